@@ -1,0 +1,37 @@
+"""Shared fixtures: the hand, and the reference data in ../shared/real (read-only)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_dir() -> Path:
+    """../shared next to the checkout (CI lays a copy beside the clone); TWIN_SHARED overrides."""
+    env = os.environ.get("TWIN_SHARED")
+    cands = [Path(env)] if env else []
+    cands += [REPO.parent / "shared", REPO.parent.parent / "shared"]
+    for c in cands:
+        if (c / "real" / "XR23AHRCPP_frame.json").is_file():
+            return c
+    raise FileNotFoundError(f"shared/ reference data not found (tried {cands}); set TWIN_SHARED")
+
+
+@pytest.fixture(scope="session")
+def shared() -> Path:
+    return shared_dir()
+
+
+@pytest.fixture(scope="session")
+def real_dir(shared: Path) -> Path:
+    return shared / "real"
+
+
+@pytest.fixture(scope="session")
+def hand():
+    from twin.hand import load_hand
+
+    return load_hand()
