@@ -1,0 +1,24 @@
+"""The `Controller` protocol: observation in, leader joint targets out. Never imports PyBullet."""
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from twin.backends.base import Observation
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A controller for the 20 Hz loop.
+
+    ``reset()`` is called once before the first tick of an episode (``info`` carries the
+    backend's metadata: object, orientation, seed... when known); ``act(obs)`` returns the
+    (16,) leader joint targets in rad for the next tick.
+    """
+
+    name: str
+
+    def reset(self, info: dict[str, Any] | None = None) -> None: ...
+
+    def act(self, obs: Observation) -> np.ndarray: ...
