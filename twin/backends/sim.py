@@ -1,0 +1,129 @@
+"""`sim` backend: the PyBullet twin world + the uSkin emulation behind the `HandBackend` interface."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from twin.backends.base import HandBackend, Observation
+from twin.hand import HandSpec, load_hand
+
+
+@dataclass
+class SimBackendConfig:
+    """Settings of the simulated hand (TOML-loadable with twin.config)."""
+
+    hand_variant: str = "uskin_4mm"
+    physics_hz: float = 240.0
+    control_hz: float = 20.0
+    gui: bool = False
+    sensor_rate_hz: float = 20.0  # uSkin sample rate (the paper's logs: 20 Hz; hardware up to 83 Hz)
+    sensor_latency_s: float = 0.0
+    transducer: str = ""  # path of a transducer TOML; "" = calibration/uskin_default.toml
+    max_step_rad: float = 0.0  # >0: clamp each command to this change per tick (as on hardware)
+
+    def validate(self) -> None:
+        if self.physics_hz <= 0 or self.control_hz <= 0:
+            raise ValueError("physics_hz and control_hz must be > 0")
+        ratio = self.physics_hz / self.control_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(f"physics_hz/control_hz must be an integer, got {ratio}")
+        if not 0 < self.sensor_rate_hz <= self.physics_hz:
+            raise ValueError("sensor_rate_hz must be in (0, physics_hz]")
+        if self.sensor_latency_s < 0:
+            raise ValueError("sensor_latency_s must be >= 0")
+
+
+class SimBackend(HandBackend):
+    """The simulated hand. ``reset(seed=..., scene=SceneConfig | object name)``."""
+
+    domain = "sim"
+
+    def __init__(self, config: SimBackendConfig | None = None, spec: HandSpec | None = None):
+        from twin.sim.world import World, WorldConfig
+        from twin.tactile.sensor import SimTactileSensor
+        from twin.tactile.transducer import load_transducer_params
+
+        self.config = config or SimBackendConfig()
+        self.config.validate()
+        self.spec = spec or load_hand(variant=self.config.hand_variant)
+        self.control_hz = self.config.control_hz
+        wc = WorldConfig(physics_hz=self.config.physics_hz, control_hz=self.config.control_hz, gui=self.config.gui)
+        self.world = World(wc, self.spec)
+        params = load_transducer_params(self.config.transducer or None)
+        self.sensor = SimTactileSensor(self.world, params=params, rate_hz=self.config.sensor_rate_hz,
+                                       latency_s=self.config.sensor_latency_s)
+        self._seed: int | None = None
+        self._scene = None
+        self._last_cmd: np.ndarray | None = None
+
+    # -------------------------------------------------------------- HandBackend
+    def reset(self, *, seed: int | None = None, scene: Any = None) -> Observation:
+        from twin.sim.scene import SceneConfig
+
+        if isinstance(scene, str):
+            scene = SceneConfig(object=scene)
+        self._seed = seed
+        self._scene = scene
+        self.world.reset(seed=seed, scene=scene)
+        self.sensor.reset(seed=seed)
+        self.sensor.maybe_sample(self.world.time_s)
+        self._table_rest = np.asarray(self.world.privileged_state().table_pos_m, dtype=np.float64).copy()
+        q, _ = self.world.joint_state()
+        self._last_cmd = q.copy()
+        return self.observe()
+
+    def observe(self) -> Observation:
+        q, dq = self.world.joint_state()
+        sample = self.sensor.latest(self.world.time_s)
+        return Observation.build(self.spec, self.world.time_s, q, dq, sample.counts, self.world.privileged_state())
+
+    def command(self, leader_targets_rad: np.ndarray) -> None:
+        q = np.asarray(leader_targets_rad, dtype=np.float64).reshape(16)
+        if not np.isfinite(q).all():
+            raise ValueError("leader targets contain NaN/inf")
+        q = self.spec.clip_joints(q)
+        if self.config.max_step_rad > 0 and self._last_cmd is not None:
+            q = self._last_cmd + np.clip(q - self._last_cmd, -self.config.max_step_rad, self.config.max_step_rad)
+        self._last_cmd = q
+        self.world.set_leader_targets(q)
+
+    def step(self) -> Observation:
+        for _ in range(self.world.substeps_per_tick):
+            self.world.step_physics()
+            self.sensor.maybe_sample(self.world.time_s)
+        return self.observe()
+
+    def close(self) -> None:
+        self.world.close()
+
+    def metadata(self) -> dict[str, Any]:
+        sp = self.world.scene_params()
+        return {
+            "domain": "sim", "control_hz": self.control_hz, "object": sp.get("object", ""),
+            "orientation_deg": sp.get("yaw_deg", float("nan")), "seed": self._seed if self._seed is not None else -1,
+            "transducer_id": self.sensor.params_id, "params": {"scene": sp, "backend": _asdict(self.config)},
+        }
+
+    # -------------------------------------------------------------- sim-only (evaluator, demonstrator)
+    def retract_table(self) -> None:
+        """Start moving the table away (the paper's "no fall after the table moves away" test)."""
+        self.world.retract_table()
+
+    def palm_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Palm (hand base) position (3,) m and quaternion (4,) xyzw in the world."""
+        import pybullet as pb
+
+        pos, quat = pb.getBasePositionAndOrientation(self.world.hand_id, physicsClientId=self.world.client_id)
+        return np.asarray(pos), np.asarray(quat)
+
+    def table_rest_pos(self) -> np.ndarray:
+        """Table position at the start of the episode (3,) m."""
+        return self._table_rest
+
+
+def _asdict(cfg) -> dict:
+    from twin.config import config_to_dict
+
+    return config_to_dict(cfg)

@@ -1,0 +1,101 @@
+"""One simulated trial as a task: build the sim hand, run a controller, evaluate, write the trial file.
+
+`run_trial_task` is the runner `twin collect` and `twin eval` fan out over processes or Ray.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from twin.control.loop import PAPER_TRIAL_TICKS, run_episode
+
+CONTROLLERS = ("demo", "hold", "replay", "policy")
+
+
+def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = None,
+                    trial: str | os.PathLike | None = None, closed_loop_ratio: float = 0.5,
+                    device: str = "cpu"):
+    """A controller by name: ``demo`` (scripted demonstrator), ``hold`` (home pose), ``replay``
+    (open-loop leader joints of ``trial``), ``policy`` (a trained ``checkpoint``)."""
+    if name == "demo":
+        from twin.control.demo import ScriptedDemonstrator
+
+        return ScriptedDemonstrator(spec)
+    if name == "hold":
+        from twin.control.replay import HoldController
+
+        return HoldController(spec.home_rad)
+    if name == "replay":
+        if trial is None:
+            raise ValueError("controller 'replay' needs a trial file (--trial)")
+        from twin.control.replay import ReplayController
+
+        return ReplayController(trial)
+    if name == "policy":
+        if checkpoint is None:
+            raise ValueError("controller 'policy' needs --checkpoint")
+        from twin.learn.policy import load_policy
+
+        return load_policy(checkpoint, closed_loop_ratio=closed_loop_ratio, device=device)
+    raise ValueError(f"unknown controller {name!r}; expected one of {CONTROLLERS}")
+
+
+def build_scene(object_name: str, orientation_deg: float | None, seed: int, options: dict[str, Any] | None = None):
+    """The SceneConfig of a task (``options['scene']`` overrides fields, e.g. randomisation)."""
+    from twin.config import config_from_dict, config_to_dict
+    from twin.sim.scene import SceneConfig
+
+    base = config_to_dict(SceneConfig())
+    base["object"] = object_name
+    if orientation_deg is not None and np.isfinite(orientation_deg):
+        base["yaw_deg"] = float(orientation_deg)
+    base["seed"] = int(seed)
+    for k, v in (options or {}).get("scene", {}).items():
+        base[k] = v
+    return config_from_dict(SceneConfig, base, f"scene of {object_name}")
+
+
+def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, controller: str = "demo", *,
+                  ticks: int = PAPER_TRIAL_TICKS, evaluate: bool = True, options: dict[str, Any] | None = None,
+                  progress: bool = False, early_table_retract_tick: int | None = None):
+    """Run one sim trial; returns the Trial with ``meta.success`` filled (when ``evaluate``)."""
+    from twin.backends.sim import SimBackend, SimBackendConfig
+    from twin.config import config_from_dict
+    from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
+    from twin.sim.objects import load_object_spec
+
+    options = dict(options or {})
+    cfg = config_from_dict(SimBackendConfig, options.get("backend", {}), "backend options")
+    scene = build_scene(object_name, orientation_deg, seed, options)
+    with SimBackend(cfg) as backend:
+        ctrl = make_controller(controller, backend.spec, checkpoint=options.get("checkpoint"),
+                               trial=options.get("trial"),
+                               closed_loop_ratio=float(options.get("closed_loop_ratio", 0.5)))
+        on_tick = None
+        if early_table_retract_tick is not None:
+            def on_tick(k, obs, cmd):  # the "table leaves before the grasp" failure case
+                if k == early_table_retract_tick:
+                    backend.retract_table()
+        result = run_episode(backend, ctrl, ticks, seed=seed, scene=scene, progress=progress, on_tick=on_tick)
+        trial = result.trial
+        if evaluate:
+            spec = load_object_spec(object_name)
+            backend.command(trial.leader_rad[-1])
+            trial.meta.success = evaluate_sim_grasp(backend, SuccessCriteria(), long_object=spec.long)
+    return trial
+
+
+def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
+    """The `twin collect` runner: ``task`` has ``object``, ``orientation_deg``, ``seed``, ``controller``,
+    ``options``; writes one trial file atomically to ``out_path`` and returns a summary."""
+    from twin.data.trial import write_trial
+
+    opts = dict(getattr(task, "options", {}) or {})
+    trial = run_sim_trial(task.object, task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
+                          ticks=int(opts.pop("ticks", PAPER_TRIAL_TICKS)), evaluate=bool(opts.pop("evaluate", True)),
+                          options=opts)
+    write_trial(trial, Path(out_path))
+    return {"path": str(out_path), "ticks": trial.n_ticks, **trial.meta.success}
