@@ -1,6 +1,7 @@
 """`sim` backend: the PyBullet twin world + the uSkin emulation behind the `HandBackend` interface."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,7 +44,7 @@ class SimBackend(HandBackend):
     def __init__(self, config: SimBackendConfig | None = None, spec: HandSpec | None = None):
         from twin.sim.world import World, WorldConfig
         from twin.tactile.sensor import SimTactileSensor
-        from twin.tactile.transducer import load_transducer_params
+        from twin.tactile.transducer import load_transducer
 
         self.config = config or SimBackendConfig()
         self.config.validate()
@@ -51,16 +52,16 @@ class SimBackend(HandBackend):
         self.control_hz = self.config.control_hz
         wc = WorldConfig(physics_hz=self.config.physics_hz, control_hz=self.config.control_hz, gui=self.config.gui)
         self.world = World(wc, self.spec)
-        params = load_transducer_params(self.config.transducer or None)
-        self.sensor = SimTactileSensor(self.world, params=params, rate_hz=self.config.sensor_rate_hz,
-                                       latency_s=self.config.sensor_latency_s)
+        transducer = load_transducer(self.config.transducer, spec=self.spec) if self.config.transducer else None
+        self.sensor = SimTactileSensor(self.world, rate_hz=self.config.sensor_rate_hz,
+                                       latency_s=self.config.sensor_latency_s, spec=self.spec, transducer=transducer)
         self._seed: int | None = None
         self._scene = None
         self._last_cmd: np.ndarray | None = None
 
     # -------------------------------------------------------------- HandBackend
     def reset(self, *, seed: int | None = None, scene: Any = None) -> Observation:
-        from twin.sim.scene import SceneConfig
+        from twin.sim.config import SceneConfig
 
         if isinstance(scene, str):
             scene = SceneConfig(object=scene)
@@ -77,7 +78,15 @@ class SimBackend(HandBackend):
     def observe(self) -> Observation:
         q, dq = self.world.joint_state()
         sample = self.sensor.latest(self.world.time_s)
-        return Observation.build(self.spec, self.world.time_s, q, dq, sample.counts, self.world.privileged_state())
+        priv = self.world.privileged_state()
+        if self.world.object is not None:
+            pos, quat = self.palm_pose()
+            obj = self.world.object.spec
+            extra = dict(priv.extra)
+            extra.update(palm_pose=np.concatenate([pos, quat]), object_long=bool(obj.long), object_soft=bool(obj.soft),
+                         object_size_m=np.asarray(obj.size_m, dtype=np.float64), tactile_forces_N=sample.forces_N)
+            priv = dataclasses.replace(priv, extra=extra)
+        return Observation.build(self.spec, self.world.time_s, q, dq, sample.counts, priv)
 
     def command(self, leader_targets_rad: np.ndarray) -> None:
         q = np.asarray(leader_targets_rad, dtype=np.float64).reshape(16)
@@ -103,7 +112,7 @@ class SimBackend(HandBackend):
         return {
             "domain": "sim", "control_hz": self.control_hz, "object": sp.get("object", ""),
             "orientation_deg": sp.get("yaw_deg", float("nan")), "seed": self._seed if self._seed is not None else -1,
-            "transducer_id": self.sensor.params_id, "params": {"scene": sp, "backend": _asdict(self.config)},
+            "transducer_id": self.sensor.param_id, "params": {"scene": sp, "backend": _asdict(self.config)},
         }
 
     # -------------------------------------------------------------- sim-only (evaluator, demonstrator)

@@ -69,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     ticks = args.ticks
     if args.backend == "sim":
         from twin.control.tasks import run_sim_trial
-        from twin.sim.scene import SceneConfig
+        from twin.sim.config import SceneConfig
 
         obj = args.object or SceneConfig().object
         orient = args.orientation if args.orientation is not None else SceneConfig().yaw_deg

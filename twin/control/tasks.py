@@ -46,7 +46,7 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
 def build_scene(object_name: str, orientation_deg: float | None, seed: int, options: dict[str, Any] | None = None):
     """The SceneConfig of a task (``options['scene']`` overrides fields, e.g. randomisation)."""
     from twin.config import config_from_dict, config_to_dict
-    from twin.sim.scene import SceneConfig
+    from twin.sim.config import SceneConfig
 
     base = config_to_dict(SceneConfig())
     base["object"] = object_name

@@ -1,4 +1,7 @@
-"""Trial files (HDF5), datasets, normaliser and LeRobot export."""
-from twin.data.trial import ContactLog, SimState, Trial, TrialError, TrialMeta, read_meta, read_trial, write_trial
+"""Trial files (HDF5), dataset index, parallel collection and LeRobot export."""
+from twin.data.dataset import TrialIndex, TrialRecord, find_trials
+from twin.data.trial import (ContactLog, SimState, Trial, TrialError, TrialInfo, TrialMeta, read_info, read_meta,
+                             read_trial, write_trial)
 
-__all__ = ["ContactLog", "SimState", "Trial", "TrialError", "TrialMeta", "read_meta", "read_trial", "write_trial"]
+__all__ = ["ContactLog", "SimState", "Trial", "TrialError", "TrialIndex", "TrialInfo", "TrialMeta", "TrialRecord",
+           "find_trials", "read_info", "read_meta", "read_trial", "write_trial"]

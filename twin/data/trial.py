@@ -14,13 +14,27 @@ Layout (schema ``twin.trial`` version 1), T = ticks at the control rate (20 Hz):
     /sim/contacts/{tick (M,) int32, link (M,) int16, position_m (M, 3), normal (M, 3), normal_force_N (M,)}
     attrs: schema, schema_version, domain ("sim"/"real"), object, orientation_deg, seed, controller,
            transducer_id, hand_variant, control_hz, twin_version, created_utc, params_json (all sim and
-           domain-randomisation parameters), success_json (evaluator flags), extra_json
+           domain-randomisation parameters), success_json (evaluator flags), extra_json, n_ticks
+
+Integrity: the first 512 bytes are an HDF5 user block holding a seal, ``TWIN-TRIAL-SEAL`` + JSON
+``{"size": bytes, "crc32": of every byte after the user block}``; readers check it before HDF5 parses
+anything, so a truncated or bit-flipped file is one clear TrialError (a damaged HDF5 header can
+otherwise crash the HDF5 library itself). Files without a seal (written before it existed) are read
+unchecked. In addition every dataset carries the HDF5 fletcher32 checksum filter (per chunk), so bytes flipped
+anywhere in the data make the read fail instead of returning wrong numbers; a truncated file fails
+HDF5's end-of-file check on open. Files written before the checksum was added read the same (the
+filter is optional per dataset). Writes go to a hidden temporary name in the same folder, are
+fsync'ed, then renamed over the final name, so a crash never leaves a partial file under the final
+name (and never damages a previous file of that name).
 """
 from __future__ import annotations
 
 import datetime as _dt
 import json
 import os
+import io
+import secrets
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +43,8 @@ import numpy as np
 
 SCHEMA = "twin.trial"
 SCHEMA_VERSION = 1
+USERBLOCK = 512  # bytes reserved before the HDF5 superblock for the integrity seal
+SEAL_MAGIC = b"TWIN-TRIAL-SEAL "
 N_JOINTS = 16
 N_TAXELS = 368
 
@@ -118,14 +134,38 @@ class Trial:
                 if n.ndim != 3 or n.shape[0] != T or n.shape[2] != 3:
                     raise TrialError(f"{source}: field 'sim/object_nodes_m': expected (T={T}, N, 3), got {n.shape}")
                 _finite(source, "sim/object_nodes_m", n)
+            c = self.sim.contacts
+            if c is not None:
+                M = int(np.asarray(c.tick).shape[0]) if np.asarray(c.tick).ndim == 1 else -1
+                if M < 0:
+                    raise TrialError(f"{source}: field 'sim/contacts/tick': expected shape (M,), got {np.asarray(c.tick).shape}")
+                _check(source, "sim/contacts/link", c.link, (M,), kind="i")
+                _check(source, "sim/contacts/tick", c.tick, (M,), kind="i")
+                _check(source, "sim/contacts/position_m", c.position_m, (M, 3))
+                _check(source, "sim/contacts/normal", c.normal, (M, 3))
+                _check(source, "sim/contacts/normal_force_N", c.normal_force_N, (M,))
+                tick = np.asarray(c.tick)
+                if M and (tick.min() < 0 or tick.max() >= T):
+                    raise TrialError(f"{source}: field 'sim/contacts/tick': values must lie in [0, {T}), "
+                                     f"got [{tick.min()}, {tick.max()}]")
+                link = np.asarray(c.link)
+                if M and c.link_names and (link.min() < 0 or link.max() >= len(c.link_names)):
+                    raise TrialError(f"{source}: field 'sim/contacts/link': index out of range of "
+                                     f"{len(c.link_names)} link_names")
 
 
-def _check(source: str, name: str, arr, shape: tuple, integer: bool = False) -> None:
+def _check(source: str, name: str, arr, shape: tuple, integer: bool = False, kind: str = "") -> None:
     if arr is None:
         raise TrialError(f"{source}: field '{name}' is missing")
     a = np.asarray(arr)
     if a.shape != shape:
         raise TrialError(f"{source}: field '{name}': expected shape {shape}, got {a.shape}")
+    if kind:
+        if a.dtype.kind not in ("iu" if kind == "i" else kind):
+            raise TrialError(f"{source}: field '{name}': expected an integer dtype, got {a.dtype}")
+        return
+    if not integer and a.dtype.kind not in "fiu":
+        raise TrialError(f"{source}: field '{name}': expected numbers, got dtype {a.dtype}")
     if integer:
         if a.dtype != np.uint16:
             raise TrialError(f"{source}: field '{name}': expected uint16 counts, got {a.dtype}")
@@ -140,7 +180,7 @@ def _finite(source: str, name: str, a: np.ndarray) -> None:
 
 
 def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) -> Path:
-    """Validate and write ``trial`` to ``path`` atomically (temporary name, then rename)."""
+    """Validate and write ``trial`` to ``path`` atomically (temporary name, fsync, then rename)."""
     import h5py
 
     from twin import __version__
@@ -148,11 +188,13 @@ def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) 
     path = Path(path)
     trial.validate(str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     meta = trial.meta
-    gz = dict(compression="gzip", compression_opts=compression, shuffle=True)
+    ck = dict(fletcher32=True)  # per-chunk checksum: corruption is an error on read, never silent
+    gz = dict(compression="gzip", compression_opts=compression, shuffle=True, fletcher32=True)
+    T = trial.n_ticks
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
             f.attrs["schema"] = SCHEMA
             f.attrs["schema_version"] = SCHEMA_VERSION
             f.attrs["domain"] = meta.domain
@@ -168,34 +210,97 @@ def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) 
             f.attrs["params_json"] = json.dumps(meta.params, default=_json_default)
             f.attrs["success_json"] = json.dumps(meta.success, default=_json_default)
             f.attrs["extra_json"] = json.dumps(meta.extra, default=_json_default)
-            f.attrs["n_ticks"] = trial.n_ticks
-            f.create_dataset("time_s", data=np.asarray(trial.time_s, np.float64))
+            f.attrs["n_ticks"] = T
+            f.create_dataset("time_s", data=np.asarray(trial.time_s, np.float64), **ck)
             if trial.wall_time_s is not None:
-                f.create_dataset("wall_time_s", data=np.asarray(trial.wall_time_s, np.float64))
+                f.create_dataset("wall_time_s", data=np.asarray(trial.wall_time_s, np.float64), **ck)
             for name in ("joint_pos_rad", "joint_vel_rad_s", "leader_rad"):
-                f.create_dataset(name, data=np.asarray(getattr(trial, name), np.float32))
-            f.create_dataset("tactile_counts", data=np.asarray(trial.tactile_counts, np.uint16), **gz)
+                f.create_dataset(name, data=np.asarray(getattr(trial, name), np.float32), **ck)
+            f.create_dataset("tactile_counts", data=np.asarray(trial.tactile_counts, np.uint16),
+                             chunks=(max(1, min(T, 128)), N_TAXELS, 3), **gz)
             if trial.sim is not None:
                 g = f.create_group("sim")
-                g.create_dataset("object_pose", data=np.asarray(trial.sim.object_pose, np.float64))
-                g.create_dataset("table_pos_m", data=np.asarray(trial.sim.table_pos_m, np.float32))
+                g.create_dataset("object_pose", data=np.asarray(trial.sim.object_pose, np.float64), **ck)
+                g.create_dataset("table_pos_m", data=np.asarray(trial.sim.table_pos_m, np.float32), **ck)
                 if trial.sim.object_nodes_m is not None:
                     g.create_dataset("object_nodes_m", data=np.asarray(trial.sim.object_nodes_m, np.float32), **gz)
                 c = trial.sim.contacts
                 if c is not None:
                     cg = g.create_group("contacts")
                     cg.attrs["link_names"] = json.dumps(list(c.link_names))
-                    cg.create_dataset("tick", data=np.asarray(c.tick, np.int32))
-                    cg.create_dataset("link", data=np.asarray(c.link, np.int16))
+                    cg.create_dataset("tick", data=np.asarray(c.tick, np.int32), **ck)
+                    cg.create_dataset("link", data=np.asarray(c.link, np.int16), **ck)
                     cg.create_dataset("position_m", data=np.asarray(c.position_m, np.float32), **gz)
                     cg.create_dataset("normal", data=np.asarray(c.normal, np.float32), **gz)
                     cg.create_dataset("normal_force_N", data=np.asarray(c.normal_force_N, np.float32), **gz)
             f.flush()
+        _seal(tmp)
+        _fsync_path(tmp)
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def _seal(p: Path) -> None:
+    """Write the size + CRC32 seal into the user block of a closed file."""
+    with open(p, "r+b") as fh:
+        fh.seek(USERBLOCK)
+        crc, size = 0, USERBLOCK
+        while chunk := fh.read(1 << 20):
+            crc = zlib.crc32(chunk, crc)
+            size += len(chunk)
+        head = SEAL_MAGIC + json.dumps({"size": size, "crc32": crc}).encode() + b"\n"
+        fh.seek(0)
+        fh.write(head.ljust(USERBLOCK, b"\0"))
+
+
+def _check_seal(data: bytes, src: str) -> None:
+    """Raise TrialError if ``data`` (a whole file) carries a seal that does not match."""
+    if not data.startswith(SEAL_MAGIC):
+        return  # an unsealed (older) file: nothing to check
+    try:
+        seal = json.loads(data[len(SEAL_MAGIC):USERBLOCK].split(b"\n", 1)[0])
+        size, crc = int(seal["size"]), int(seal["crc32"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise _err(src, "field 'seal' (user block) is corrupt", exc) from exc
+    if len(data) != size:
+        kind = "truncated" if len(data) < size else "has trailing bytes"
+        raise TrialError(f"{src}: file is {kind}: {len(data)} bytes, the seal says {size} (field 'seal.size')")
+    got = zlib.crc32(memoryview(data)[USERBLOCK:])
+    if got != crc:
+        raise TrialError(f"{src}: file is corrupt: CRC32 {got:08x} does not match the seal {crc:08x} "
+                         f"(field 'seal.crc32'; bytes changed after writing)")
+
+
+def _fsync_path(p: Path) -> None:
+    fd = os.open(p, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(d: Path) -> None:
+    """Make a rename durable (POSIX); a no-op where directories cannot be opened (Windows)."""
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def is_temporary(path: str | os.PathLike) -> bool:
+    """True for the hidden in-progress names ``write_trial`` uses (``.NAME.PID.RAND.tmp``)."""
+    name = Path(path).name
+    return name.startswith(".") and name.endswith(".tmp")
 
 
 def _json_default(o):
@@ -208,81 +313,266 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+# dataset name -> (shape after the tick axis or None for "any", numpy dtype kind(s) allowed)
+_DATASETS: dict[str, tuple[tuple | None, str]] = {
+    "time_s": ((), "f"),
+    "wall_time_s": ((), "f"),
+    "joint_pos_rad": ((N_JOINTS,), "f"),
+    "joint_vel_rad_s": ((N_JOINTS,), "f"),
+    "leader_rad": ((N_JOINTS,), "f"),
+    "tactile_counts": ((N_TAXELS, 3), "u"),
+    "sim/object_pose": ((7,), "f"),
+    "sim/table_pos_m": ((3,), "f"),
+    "sim/object_nodes_m": (None, "f"),
+}
+_REQUIRED = ("time_s", "joint_pos_rad", "joint_vel_rad_s", "leader_rad", "tactile_counts")
+# attributes every schema-1 file carries (write_trial writes them all)
+_REQUIRED_ATTRS = ("domain", "object", "orientation_deg", "seed", "controller", "control_hz")
+
+
+@dataclass
+class TrialInfo:
+    """What ``read_info`` learns from a trial file without reading its arrays."""
+
+    path: Path
+    meta: TrialMeta
+    n_ticks: int
+    has_sim: bool
+    size_bytes: int
+
+
+def _err(src: str, what: str, exc: BaseException | None = None) -> TrialError:
+    tail = f" ({type(exc).__name__}: {exc})" if exc is not None else ""
+    return TrialError(f"{src}: {what}{tail}")
+
+
+def _dataset(f, name: str, src: str, T: int | None):
+    """The h5py dataset ``name``, its shape and dtype checked from the header (no data read)."""
+    try:
+        present = name in f
+    except Exception as exc:  # a damaged group B-tree / link table
+        raise _err(src, f"field '{name}' cannot be looked up: file is corrupt", exc) from exc
+    if not present:
+        raise TrialError(f"{src}: field '{name}' is missing")
+    try:
+        d = f[name]
+        shape, dtype = tuple(d.shape), d.dtype
+    except Exception as exc:
+        raise _err(src, f"field '{name}' has a corrupt header", exc) from exc
+    tail, kind = _DATASETS[name]
+    if tail is not None:
+        want = ("T",) + tail
+        if len(shape) != len(want) or shape[1:] != tail:
+            raise TrialError(f"{src}: field '{name}': expected shape {_fmt(want)}, got {shape}")
+    if T is not None and (not shape or shape[0] != T):
+        raise TrialError(f"{src}: field '{name}': has {shape[0] if shape else 'no'} ticks, expected T={T}")
+    if name == "tactile_counts":
+        if dtype != np.uint16:
+            raise TrialError(f"{src}: field '{name}': expected uint16 counts, got {dtype}")
+    elif dtype.kind not in kind:
+        raise TrialError(f"{src}: field '{name}': expected a floating dtype, got {dtype}")
+    return d
+
+
+def _fmt(shape: tuple) -> str:
+    return "(" + ", ".join(str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
 def _read(f, name: str, source: str) -> np.ndarray:
-    if name not in f:
+    """Read a whole dataset; any HDF5/filter error (checksum, inflate, short read) -> TrialError."""
+    try:
+        present = name in f
+    except Exception as exc:
+        raise _err(source, f"field '{name}' cannot be looked up: file is corrupt", exc) from exc
+    if not present:
         raise TrialError(f"{source}: field '{name}' is missing")
     try:
         return f[name][()]
-    except (OSError, RuntimeError, ValueError) as exc:
-        raise TrialError(f"{source}: field '{name}' is corrupt or truncated ({exc})") from exc
+    except Exception as exc:  # h5py raises OSError/RuntimeError/ValueError/KeyError on damage
+        raise _err(source, f"field '{name}' is corrupt or truncated", exc) from exc
 
 
-def read_trial(path: str | os.PathLike, *, load_sim: bool = True) -> Trial:
-    """Read and validate a trial file; TrialError names the file and the field."""
+def _open(path: Path, verify: bool = True):
+    """Open a trial file for reading; with ``verify`` the whole file is read and its seal checked first."""
     import h5py
 
-    path = Path(path)
     src = str(path)
     if not path.is_file():
         raise TrialError(f"{src}: no such trial file")
+    size = path.stat().st_size
+    if size == 0:
+        raise TrialError(f"{src}: file is empty (0 bytes; truncated)")
     try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise TrialError(f"{src}: not a readable HDF5 trial file (truncated or corrupt: {exc})") from exc
-    with f:
-        try:
-            attrs = dict(f.attrs)
-        except (OSError, RuntimeError) as exc:
-            raise TrialError(f"{src}: attributes are corrupt ({exc})") from exc
-        if attrs.get("schema") != SCHEMA:
-            raise TrialError(f"{src}: attribute 'schema' is {attrs.get('schema')!r}, expected {SCHEMA!r}")
-        ver = int(attrs.get("schema_version", -1))
-        if ver != SCHEMA_VERSION:
-            raise TrialError(f"{src}: attribute 'schema_version' is {ver}, this twin reads {SCHEMA_VERSION}")
-
-        def js(key: str) -> dict:
+        if verify:
             try:
-                return json.loads(attrs.get(key, "{}"))
-            except (TypeError, json.JSONDecodeError) as exc:
-                raise TrialError(f"{src}: attribute '{key}' is not valid JSON") from exc
+                data = path.read_bytes()
+            except OSError as exc:
+                raise _err(src, "cannot read the file", exc) from exc
+            _check_seal(data, src)
+            return h5py.File(io.BytesIO(data), "r")
+        return h5py.File(path, "r")
+    except TrialError:
+        raise
+    except Exception as exc:
+        raise _err(src, f"not a readable HDF5 trial file ({size} bytes; truncated or corrupt)", exc) from exc
 
-        meta = TrialMeta(
-            domain=str(attrs.get("domain", "")), object=str(attrs.get("object", "")),
-            orientation_deg=float(attrs.get("orientation_deg", float("nan"))), seed=int(attrs.get("seed", -1)),
-            controller=str(attrs.get("controller", "")), transducer_id=str(attrs.get("transducer_id", "")),
-            hand_variant=str(attrs.get("hand_variant", "")), control_hz=float(attrs.get("control_hz", 20.0)),
-            twin_version=str(attrs.get("twin_version", "")), created_utc=str(attrs.get("created_utc", "")),
-            params=js("params_json"), success=js("success_json"), extra=js("extra_json"),
-        )
-        t = _read(f, "time_s", src)
-        tac = _read(f, "tactile_counts", src)
-        if tac.ndim != 3 or tac.shape[1:] != (N_TAXELS, 3):
-            raise TrialError(f"{src}: field 'tactile_counts': expected shape (T, 368, 3), got {tac.shape}")
-        n_attr = attrs.get("n_ticks")
-        if n_attr is not None and int(n_attr) != len(t):
-            raise TrialError(f"{src}: field 'time_s' has {len(t)} ticks but attribute 'n_ticks' says {int(n_attr)}")
-        sim = None
-        if load_sim and "sim" in f:
-            g = f["sim"]
-            nodes = _read(g, "object_nodes_m", src + ":sim") if "object_nodes_m" in g else None
-            contacts = None
-            if "contacts" in g:
-                cg = g["contacts"]
-                contacts = ContactLog(
-                    tick=_read(cg, "tick", src), link=_read(cg, "link", src), position_m=_read(cg, "position_m", src),
-                    normal=_read(cg, "normal", src), normal_force_N=_read(cg, "normal_force_N", src),
-                    link_names=tuple(json.loads(cg.attrs.get("link_names", "[]"))))
-            sim = SimState(object_pose=_read(g, "object_pose", src + ":sim"),
-                           table_pos_m=_read(g, "table_pos_m", src + ":sim"), object_nodes_m=nodes, contacts=contacts)
-        trial = Trial(
-            time_s=t, joint_pos_rad=_read(f, "joint_pos_rad", src), joint_vel_rad_s=_read(f, "joint_vel_rad_s", src),
-            leader_rad=_read(f, "leader_rad", src), tactile_counts=tac, meta=meta, sim=sim,
-            wall_time_s=_read(f, "wall_time_s", src) if "wall_time_s" in f else None, path=path,
-        )
+
+def _attr_str(v: Any) -> str:
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if isinstance(v, np.ndarray) and v.shape == ():
+        return _attr_str(v.item())
+    return str(v)
+
+
+def _header(f, src: str) -> tuple[TrialMeta, dict]:
+    """Parse and check the file attributes (schema, version, metadata)."""
+    try:
+        keys = list(f.attrs.keys())
+    except Exception as exc:
+        raise _err(src, "attributes are corrupt", exc) from exc
+    attrs: dict[str, Any] = {}
+    for k in keys:
+        try:
+            attrs[k] = f.attrs[k]
+        except Exception as exc:
+            raise _err(src, f"attribute '{k}' is corrupt", exc) from exc
+    schema = _attr_str(attrs["schema"]) if "schema" in attrs else None
+    if schema != SCHEMA:
+        raise TrialError(f"{src}: attribute 'schema' is {schema!r}, expected {SCHEMA!r} (not a twin trial file)")
+    try:
+        ver = int(attrs.get("schema_version", -1))
+    except (TypeError, ValueError):
+        raise TrialError(f"{src}: attribute 'schema_version' is not an integer: {attrs.get('schema_version')!r}") from None
+    if ver != SCHEMA_VERSION:
+        hint = "written by a newer twin; upgrade twin" if ver > SCHEMA_VERSION else "unsupported old or missing version"
+        raise TrialError(f"{src}: attribute 'schema_version' is {ver}, this twin reads {SCHEMA_VERSION} ({hint})")
+    for k in _REQUIRED_ATTRS:
+        if k not in attrs:
+            raise TrialError(f"{src}: attribute '{k}' is missing")
+
+    def num(key: str, conv, default):
+        if key not in attrs:
+            return default
+        try:
+            return conv(attrs[key])
+        except (TypeError, ValueError):
+            raise TrialError(f"{src}: attribute '{key}' is not a number: {attrs[key]!r}") from None
+
+    def js(key: str) -> dict:
+        try:
+            out = json.loads(_attr_str(attrs.get(key, "{}")))
+        except (TypeError, ValueError) as exc:
+            raise TrialError(f"{src}: attribute '{key}' is not valid JSON") from exc
+        if not isinstance(out, dict):
+            raise TrialError(f"{src}: attribute '{key}' must be a JSON object, got {type(out).__name__}")
+        return out
+
+    meta = TrialMeta(
+        domain=_attr_str(attrs.get("domain", "")), object=_attr_str(attrs.get("object", "")),
+        orientation_deg=num("orientation_deg", float, float("nan")), seed=num("seed", int, -1),
+        controller=_attr_str(attrs.get("controller", "")), transducer_id=_attr_str(attrs.get("transducer_id", "")),
+        hand_variant=_attr_str(attrs.get("hand_variant", "")), control_hz=num("control_hz", float, 20.0),
+        twin_version=_attr_str(attrs.get("twin_version", "")), created_utc=_attr_str(attrs.get("created_utc", "")),
+        params=js("params_json"), success=js("success_json"), extra=js("extra_json"),
+    )
+    if meta.domain not in ("sim", "real"):
+        raise TrialError(f"{src}: attribute 'domain' must be 'sim' or 'real', got {meta.domain!r}")
+    if not (meta.control_hz > 0 and np.isfinite(meta.control_hz)):
+        raise TrialError(f"{src}: attribute 'control_hz' must be a positive number, got {meta.control_hz!r}")
+    return meta, attrs
+
+
+def _check_layout(f, attrs: dict, src: str) -> tuple[int, bool]:
+    """Check every dataset's presence, shape and dtype from the headers; returns (T, has_sim)."""
+    T = int(_dataset(f, "time_s", src, None).shape[0])
+    n_attr = attrs.get("n_ticks")
+    if n_attr is not None and int(n_attr) != T:
+        raise TrialError(f"{src}: field 'time_s' has {T} ticks but attribute 'n_ticks' says {int(n_attr)}")
+    for name in _REQUIRED[1:]:
+        _dataset(f, name, src, T)
+    if "wall_time_s" in f:
+        _dataset(f, "wall_time_s", src, T)
+    has_sim = "sim" in f
+    if has_sim:
+        for name in ("sim/object_pose", "sim/table_pos_m"):
+            _dataset(f, name, src, T)
+        if "sim/object_nodes_m" in f:
+            d = _dataset(f, "sim/object_nodes_m", src, T)
+            if d.ndim != 3 or d.shape[2] != 3:
+                raise TrialError(f"{src}: field 'sim/object_nodes_m': expected (T={T}, N, 3), got {d.shape}")
+    return T, has_sim
+
+
+def read_info(path: str | os.PathLike, *, verify: bool = True) -> TrialInfo:
+    """Attributes plus a header check of every dataset (shapes, dtypes, tick counts); decodes no arrays.
+
+    With ``verify`` (default) the file's seal (size + CRC32 of all bytes) is checked first, so any
+    truncation or flipped byte is found without decompressing the data (one sequential read of the
+    file). ``verify=False`` only parses the HDF5 headers (fastest; for trusted local files).
+    """
+    path = Path(path)
+    src = str(path)
+    f = _open(path, verify)
+    try:
+        with f:
+            meta, attrs = _header(f, src)
+            T, has_sim = _check_layout(f, attrs, src)
+    except TrialError:
+        raise
+    except Exception as exc:  # anything else the HDF5 library raises on a damaged file
+        raise _err(src, "file is corrupt", exc) from exc
+    return TrialInfo(path=path, meta=meta, n_ticks=T, has_sim=has_sim, size_bytes=path.stat().st_size)
+
+
+def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool = True) -> Trial:
+    """Read and validate a trial file; TrialError names the file and the field.
+
+    Detects: a missing/empty/truncated file, a wrong schema or schema_version, missing attributes
+    or datasets, wrong shapes/dtypes (e.g. (T, 367, 3) tactile or float counts), and corrupt data
+    (checksum / gzip errors) in any dataset it loads. ``verify`` checks the whole-file seal first
+    (size + CRC32); without it, corruption is caught per dataset by the fletcher32/gzip filters.
+    """
+    path = Path(path)
+    src = str(path)
+    f = _open(path, verify)
+    try:
+        with f:
+            meta, attrs = _header(f, src)
+            _, has_sim = _check_layout(f, attrs, src)
+            sim = None
+            if load_sim and has_sim:
+                g = f["sim"]
+                gs = src + ":sim"
+                nodes = _read(g, "object_nodes_m", gs) if "object_nodes_m" in g else None
+                contacts = None
+                if "contacts" in g:
+                    cg = g["contacts"]
+                    cs = src + ":sim/contacts"
+                    try:
+                        names = json.loads(_attr_str(cg.attrs.get("link_names", "[]")))
+                    except Exception as exc:
+                        raise _err(src, "attribute 'sim/contacts.link_names' is corrupt", exc) from exc
+                    contacts = ContactLog(
+                        tick=_read(cg, "tick", cs), link=_read(cg, "link", cs), position_m=_read(cg, "position_m", cs),
+                        normal=_read(cg, "normal", cs), normal_force_N=_read(cg, "normal_force_N", cs),
+                        link_names=tuple(str(n) for n in names))
+                sim = SimState(object_pose=_read(g, "object_pose", gs), table_pos_m=_read(g, "table_pos_m", gs),
+                               object_nodes_m=nodes, contacts=contacts)
+            trial = Trial(
+                time_s=_read(f, "time_s", src), joint_pos_rad=_read(f, "joint_pos_rad", src),
+                joint_vel_rad_s=_read(f, "joint_vel_rad_s", src), leader_rad=_read(f, "leader_rad", src),
+                tactile_counts=_read(f, "tactile_counts", src), meta=meta, sim=sim,
+                wall_time_s=_read(f, "wall_time_s", src) if "wall_time_s" in f else None, path=path,
+            )
+    except TrialError:
+        raise
+    except Exception as exc:
+        raise _err(src, "file is corrupt", exc) from exc
     trial.validate(src)
     return trial
 
 
-def read_meta(path: str | os.PathLike) -> TrialMeta:
-    """Only the attributes (fast; for indexing a directory of trials)."""
-    return read_trial(path, load_sim=False).meta
+def read_meta(path: str | os.PathLike, *, verify: bool = True) -> TrialMeta:
+    """Only the attributes, after the seal and a header check of the datasets (for indexing a directory)."""
+    return read_info(path, verify=verify).meta

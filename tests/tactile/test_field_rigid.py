@@ -1,0 +1,186 @@
+"""Rigid contacts: force conservation, spatial response, shear direction and friction cone."""
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from twin.tactile.field import ContactField, winkler_loads
+from twin.tactile.scenes import link_pose, make_box, make_sphere, module_frame, only_collide_with
+from twin.tactile.transducer import Transducer
+
+from _tactile_helpers import push, ref
+
+MODULE = "10"  # index proximal, link_1.0, 4x4
+
+
+def _grid(hand, vals):
+    lay = hand.layout
+    idx = lay.module_indices[MODULE]
+    g = np.zeros((4, 4))
+    g[lay.row[idx], lay.col[idx]] = vals
+    return g
+
+
+@pytest.mark.parametrize("force_N", [1.0, 3.0, 5.0])
+def test_plate_force_is_conserved_and_lights_all_16(rigid_scene, field, hand, force_N):
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    plate = make_box(cid, (0.002, 0.015, 0.015), c + n * 0.002, mass_kg=0.01)
+    only_collide_with(sc, plate, ["link_1.0"])
+    push(sc, plate, lambda i: -n * force_N, 120)
+    out = field.compute([ref(plate)])
+    idx = hand.layout.module_indices[MODULE]
+    total = out[idx, 2].sum()
+    assert abs(total - force_N) <= 0.15 * force_N
+    assert (out[idx, 2] > 0.02 * force_N / 16).all()  # every taxel of the module responds
+    assert abs(out[:, 2].sum() - total) < 1e-9  # nothing outside the module
+    # evenly: a flat plate loads the 16 taxels within a factor 2 of each other
+    assert out[idx, 2].max() < 2 * out[idx, 2].min()
+    # end to end through the transducer (counts -> N): still within 15 %
+    tr = Transducer.from_params(spec=hand, seed=0)
+    est = tr.to_newtons(tr.forward(out, 0.0))
+    assert abs(est[idx, 2].sum() - force_N) <= 0.15 * force_N
+    assert (est[idx, 2] > 0).all()
+
+
+def _sphere_press(sc, field, hand, row, col, force_N=2.0):
+    cid = sc.client_id
+    lay = hand.layout
+    idx = lay.module_indices[MODULE]
+    k = idx[(lay.row[idx] == row) & (lay.col[idx] == col)][0]
+    pos, rot = link_pose(cid, sc.hand_id, sc.link_index["link_1.0"])
+    tp, tn = rot @ lay.pos_m[k] + pos, rot @ lay.normal[k]
+    s = make_sphere(cid, 0.004, tp + tn * 0.004, mass_kg=0.01)
+    only_collide_with(sc, s, ["link_1.0"])
+    push(sc, s, lambda i: -tn * force_N, 100)
+    out = field.compute([ref(s)])
+    p.removeBody(s, physicsClientId=cid)
+    field.reset()
+    return out, k
+
+
+@pytest.mark.parametrize("row,col", [(1, 1), (2, 3)])
+def test_sphere_peaks_under_it_and_decays(rigid_scene, field, hand, row, col):
+    out, k = _sphere_press(rigid_scene, field, hand, row, col)
+    idx = hand.layout.module_indices[MODULE]
+    fz = out[idx, 2]
+    assert idx[np.argmax(fz)] == k
+    assert abs(fz.sum() - 2.0) < 0.3
+    d = np.linalg.norm(hand.layout.pos_m[idx] - hand.layout.pos_m[k], axis=1)
+    order = np.argsort(d, kind="stable")
+    for a, b in zip(order[:-1], order[1:]):  # non-increasing with distance (equal distances may tie)
+        if d[b] > d[a] + 1e-6:
+            assert fz[b] <= fz[a] + 1e-9
+    ring1 = (d > 1e-3) & (d < 5e-3)
+    assert (fz[ring1] > 0).all() and fz[ring1].max() < 0.5 * fz.max()  # neighbours respond, less
+
+
+def test_moving_the_sphere_moves_the_peak(rigid_scene, field, hand):
+    a, ka = _sphere_press(rigid_scene, field, hand, 1, 1)
+    b, kb = _sphere_press(rigid_scene, field, hand, 2, 2)
+    assert ka != kb
+    assert np.argmax(a[:, 2]) == ka and np.argmax(b[:, 2]) == kb
+
+
+@pytest.mark.parametrize("axis", ["x", "-y"])
+def test_slide_shear_follows_direction_within_cone(rigid_scene, field, hand, axis):
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    direction = {"x": sx, "-y": -sy}[axis]
+    mu_obj = 0.6
+    blk = make_box(cid, (0.002, 0.004, 0.004), c + n * 0.002 - direction * 0.004, mass_kg=0.2, friction=mu_obj)
+    only_collide_with(sc, blk, ["link_1.0"])
+    fN, ft = 2.0, 0.8  # mu = 0.6 * 0.5 (skin) = 0.3 -> 0.6 N friction < 0.8 N: it slides
+    push(sc, blk, lambda i: -n * fN, 40)
+    field.compute([ref(blk, mu_obj)])
+    x0 = np.array(p.getBasePositionAndOrientation(blk, physicsClientId=cid)[0])
+    outs = []
+    push(sc, blk, lambda i: -n * fN + direction * ft, 30, every=lambda i: outs.append(field.compute([ref(blk, mu_obj)])))
+    x1 = np.array(p.getBasePositionAndOrientation(blk, physicsClientId=cid)[0])
+    assert (x1 - x0) @ direction > 1e-3  # it did slide
+    idx = hand.layout.module_indices[MODULE]
+    mu = mu_obj * field.taxel_friction
+    want = {"x": np.array([1.0, 0.0]), "-y": np.array([0.0, -1.0])}[axis]
+    for out in outs[5:]:
+        shear = out[:, :2]
+        mag = np.linalg.norm(shear, axis=1)
+        assert (mag <= mu * out[:, 2] + 1e-9).all()  # friction cone at every taxel
+        loaded = idx[out[idx, 2] > 0.05]
+        assert len(loaded) > 0
+        assert (shear[loaded] @ want > 0.7 * mag[loaded]).all()  # along the slide direction
+        assert shear[loaded].sum(axis=0) @ want > 0.5 * mu_obj * 0.5 * out[idx, 2].sum()
+
+
+def test_stick_spring_reanchors_and_releases(rigid_scene, field, hand):
+    """Sticking under a small tangential load: shear follows the load; lifting releases the spring."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    blk = make_box(cid, (0.002, 0.005, 0.005), c + n * 0.002, mass_kg=0.01, friction=1.0)
+    only_collide_with(sc, blk, ["link_1.0"])
+    push(sc, blk, lambda i: -n * 2.0 + sx * 0.3, 80)
+    out = field.compute([ref(blk, 1.0)])
+    assert out[:, 0].sum() == pytest.approx(0.3, rel=0.3)
+    p.resetBasePositionAndOrientation(blk, list(c + n * 0.02), [0, 0, 0, 1], physicsClientId=cid)
+    p.stepSimulation(physicsClientId=cid)
+    out = field.compute([ref(blk, 1.0)])
+    assert not out.any()
+    assert not field._stick[blk].active.any()
+
+
+def test_winkler_conserves_and_matches_bruteforce():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        g = rng.uniform(0, 2e-3, size=12)
+        F = rng.uniform(0.1, 5)
+        loads = winkler_loads(g, F, 5000.0)
+        assert loads.sum() == pytest.approx(F)
+        # brute force: bisection on the depth
+        lo, hi = 0.0, 1.0
+        for _ in range(200):
+            mid = (lo + hi) / 2
+            if (5000.0 * np.maximum(0, mid - (g - g.min()))).sum() > F:
+                hi = mid
+            else:
+                lo = mid
+        np.testing.assert_allclose(loads, 5000.0 * np.maximum(0, lo - (g - g.min())), atol=1e-6)
+
+
+def test_vectorised_taxel_world_matches_per_taxel(rigid_scene, field, hand):
+    """The batched gather of link poses equals a per-taxel computation, for all 368 taxels."""
+    q = np.linspace(0.1, 0.6, 16)
+    from twin.tactile.scenes import set_hand_pose
+
+    set_hand_pose(rigid_scene, q)
+    P, Fr = field.taxel_world()
+    assert P.shape == (368, 3) and Fr.shape == (368, 3, 3)
+    lay = hand.layout
+    for i in range(0, 368, 7):
+        pos, rot = link_pose(rigid_scene.client_id, rigid_scene.hand_id, rigid_scene.link_index[str(lay.link[i])])
+        np.testing.assert_allclose(P[i], rot @ lay.pos_m[i] + pos, atol=1e-6)  # float32 quaternions
+        np.testing.assert_allclose(Fr[i][:, 2], rot @ lay.normal[i], atol=1e-6)
+    # pre-gathered indices cover every taxel exactly once
+    allidx = np.sort(np.concatenate(list(field.link_taxels.values())))
+    np.testing.assert_array_equal(allidx, np.arange(368))
+
+
+def test_two_bodies_sum(rigid_scene, field, hand):
+    """compute over several bodies = the sum of separate computations (batched equivalence)."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    bodies = []
+    for m, link in (("10", "link_1.0"), ("12", "link_2.0")):
+        c, n, _, _ = module_frame(sc, m)
+        b = make_box(cid, (0.002, 0.01, 0.01), c + n * 0.002, mass_kg=0.01)
+        only_collide_with(sc, b, [link])
+        bodies.append((b, n))
+    for _ in range(80):
+        for b, n in bodies:
+            pos = p.getBasePositionAndOrientation(b, physicsClientId=cid)[0]
+            p.applyExternalForce(b, -1, list(-n * 1.5), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+    both = field.compute([ref(b) for b, _ in bodies])
+    f2 = ContactField(cid, sc.hand_id, sc.link_index, hand)
+    sep = f2.compute([ref(bodies[0][0])]) + f2.compute([ref(bodies[1][0])])
+    np.testing.assert_allclose(both, sep, atol=1e-12)
+    assert both[hand.layout.module_indices["10"], 2].sum() == pytest.approx(1.5, rel=0.15)
+    assert both[hand.layout.module_indices["12"], 2].sum() == pytest.approx(1.5, rel=0.15)

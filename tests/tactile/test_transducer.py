@@ -1,0 +1,170 @@
+"""Transducer: rest reading, noise, saturation, hysteresis, calibration seam, config."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from twin.assets import asset_path
+from twin.config import ConfigError, load_config
+from twin.tactile.transducer import (CalibrationError, Transducer, TransducerParams, fit_baseline, fit_sensitivity,
+                                     load_baseline, load_transducer)
+from twin.tactile.xela import parse_frame
+
+
+def test_default_baseline_is_the_real_frame(real_dir):
+    real = parse_frame((real_dir / "XR23AHRCPP_frame.json").read_text()).counts
+    np.testing.assert_array_equal(load_baseline(asset_path("calibration", "baseline_XR23AHRCPP.csv")), real)
+
+
+def test_default_toml_loads_with_spec_values():
+    prm = load_config(TransducerParams, asset_path("calibration", "uskin_default.toml"))
+    assert prm.sensitivity_z_LSB_per_N == pytest.approx(1 / 0.000729)
+    assert prm.sensitivity_x_LSB_per_N == pytest.approx(1 / 0.000628)
+    assert prm == TransducerParams()  # the TOML documents the dataclass defaults
+
+
+def test_no_contact_reads_baseline_plus_noise(hand):
+    tr = load_transducer(spec=hand, seed=3)
+    frames = np.stack([tr.forward(np.zeros((368, 3)), 0.05 * k) for k in range(200)]).astype(float)
+    assert frames.dtype == float and frames.shape == (200, 368, 3)
+    prm = tr.params
+    dev = frames - tr.baseline
+    tot = np.sqrt(np.array([prm.noise_std_x_LSB ** 2 + prm.drift_std_x_LSB ** 2,
+                            prm.noise_std_y_LSB ** 2 + prm.drift_std_y_LSB ** 2,
+                            prm.noise_std_z_LSB ** 2 + prm.drift_std_z_LSB ** 2]))
+    assert (np.abs(dev) <= 6 * tot + 1).all()  # every taxel: baseline +- noise
+    noise = np.diff(frames, axis=0).std(axis=(0, 1)) / np.sqrt(2)  # drift is slow: differences = noise
+    np.testing.assert_allclose(noise, [prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB], rtol=0.15)
+    # counts -> N at rest: a few mN
+    assert np.abs(tr.to_newtons(frames).mean(axis=0)).max() < 0.05
+
+
+def test_saturation_clamps_to_16_bit(hand):
+    tr = Transducer.from_params(spec=hand, seed=0)
+    f = np.zeros((368, 3))
+    f[:10, 2] = 100.0  # 137k LSB above baseline
+    f[10:20, 0] = -100.0
+    f[20:30, 1] = 100.0
+    c = tr.forward(f, 0.0)
+    assert c.dtype == np.uint16 and c.shape == (368, 3)
+    assert (c[:10, 2] == 65535).all() and (c[10:20, 0] == 0).all() and (c[20:30, 1] == 65535).all()
+
+
+def test_response_sign_and_scale(hand):
+    prm = dataclasses.replace(TransducerParams(), noise_std_x_LSB=0, noise_std_y_LSB=0, noise_std_z_LSB=0,
+                              drift_std_x_LSB=0, drift_std_y_LSB=0, drift_std_z_LSB=0)
+    tr = Transducer.from_params(prm, spec=hand, seed=0)
+    idx = hand.layout.module_indices["10"]
+    f = np.zeros((368, 3))
+    f[idx, 2] = 0.5
+    f[idx, 0] = 0.1
+    c = tr.forward(f, 0.0).astype(float) - tr.baseline
+    assert (c[idx, 2] > 0.5 * 0.6 / 0.000729).all()  # pressing raises z
+    assert (c[idx, 0] > 0).all()
+    est = tr.to_newtons(tr.forward(f, 0.0))
+    assert est[idx, 2].sum() == pytest.approx(8.0, rel=0.05)
+
+
+def test_poisson_shear_points_away_from_a_pressed_neighbour(hand):
+    prm = dataclasses.replace(TransducerParams(), cross_axis_std=0.0, noise_std_x_LSB=0, noise_std_y_LSB=0,
+                              noise_std_z_LSB=0, drift_std_x_LSB=0, drift_std_y_LSB=0, drift_std_z_LSB=0)
+    tr = Transducer.from_params(prm, spec=hand, seed=0)
+    lay = hand.layout
+    idx = lay.module_indices["10"]
+    k = idx[(lay.row[idx] == 1) & (lay.col[idx] == 1)][0]
+    f = np.zeros((368, 3))
+    f[k, 2] = 2.0
+    y = tr.transduce(f)
+    for j in idx[idx != k]:
+        away = lay.pos_m[j] - lay.pos_m[k]
+        away_t = np.array([away @ lay.shear_x[j], away @ lay.shear_y[j]])
+        assert y[j, :2] @ away_t > 0
+
+
+def test_hysteresis_unloading_reads_higher(hand):
+    prm = dataclasses.replace(TransducerParams(), noise_std_x_LSB=0, noise_std_y_LSB=0, noise_std_z_LSB=0,
+                              drift_std_x_LSB=0, drift_std_y_LSB=0, drift_std_z_LSB=0)
+    tr = Transducer.from_params(prm, spec=hand, seed=0)
+    f = np.zeros((368, 3))
+    up = []
+    for v in np.linspace(0, 5, 11):
+        f[50, 2] = v
+        up.append(tr.transduce(f.copy())[50, 2])
+    down = []
+    for v in np.linspace(5, 0, 11):
+        f[50, 2] = v
+        down.append(tr.transduce(f.copy())[50, 2])
+    up, down = np.array(up), np.array(down)[::-1]
+    assert (down[1:-1] > up[1:-1]).all()
+    assert down[0] == pytest.approx(0.0, abs=1e-12)  # returns to zero
+    assert (down - up).max() <= prm.hysteresis_frac * 5.0 * 1.1 + 1e-9
+
+
+def test_reset_seed_reproducible(hand):
+    tr = Transducer.from_params(spec=hand, seed=7)
+    a = [tr.forward(np.zeros((368, 3)), 0.05 * k) for k in range(5)]
+    tr.reset(seed=7)
+    b = [tr.forward(np.zeros((368, 3)), 0.05 * k) for k in range(5)]
+    np.testing.assert_array_equal(np.stack(a), np.stack(b))
+    tr.reset(seed=8)
+    assert not np.array_equal(tr.forward(np.zeros((368, 3)), 0.0), a[0])
+
+
+def test_fit_baseline_and_sensitivity_recover_truth(hand):
+    tr = Transducer.from_params(spec=hand, seed=1)
+    rest = np.stack([tr.forward(np.zeros((368, 3)), 0.0) for _ in range(100)])
+    b = fit_baseline(rest)
+    assert np.abs(b - (tr.baseline + tr.state.drift)).max() < 2.0
+    rng = np.random.default_rng(0)
+    prm = dataclasses.replace(tr.params, spread_frac=0, poisson_frac=0, cross_axis_std=0, hysteresis_frac=0)
+    t2 = Transducer.from_params(prm, spec=hand, seed=2)
+    loads = rng.uniform(-0.5, 0.5, size=(60, 368, 3))
+    loads[..., 2] = np.abs(loads[..., 2]) * 4
+    frames = np.stack([t2.forward(f, 0.0) for f in loads])
+    s = fit_sensitivity(frames, loads, t2.baseline + t2.state.drift)
+    np.testing.assert_allclose(s, t2.sensitivity, rtol=0.01)
+    cal = t2.with_calibration(baseline=b, sensitivity=s)
+    assert cal.param_id != t2.param_id
+    np.testing.assert_allclose(cal.nominal_sensitivity, s)
+    with pytest.raises(CalibrationError):
+        fit_baseline(np.zeros((3, 367, 3)))
+
+
+def test_param_id_tracks_parameters(hand):
+    a = Transducer.from_params(spec=hand)
+    b = Transducer.from_params(dataclasses.replace(TransducerParams(), noise_std_z_LSB=3.0), spec=hand)
+    assert a.param_id.startswith("uskin_default-") and a.param_id != b.param_id
+    assert a.param_id == Transducer.from_params(spec=hand, seed=5).param_id  # the seed is not a parameter
+
+
+def test_bad_config_names_file_and_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nsensitivity_z_LSB_per_N = -1.0\n')
+    with pytest.raises(ConfigError, match="bad.toml"):
+        load_config(TransducerParams, bad)
+    bad.write_text('noise_std_q_LSB = 1.0\n')
+    with pytest.raises(ConfigError, match="noise_std_q_LSB"):
+        load_config(TransducerParams, bad)
+    csvf = tmp_path / "b.csv"
+    csvf.write_text("server_index,x,y,z\n0,1,2,3\n")
+    with pytest.raises(CalibrationError, match="b.csv"):
+        load_baseline(csvf)
+
+
+def test_forward_matches_per_taxel_reference(hand):
+    """The vectorised chain equals a per-taxel loop implementation (noise-free)."""
+    prm = dataclasses.replace(TransducerParams(), noise_std_x_LSB=0, noise_std_y_LSB=0, noise_std_z_LSB=0,
+                              drift_std_x_LSB=0, drift_std_y_LSB=0, drift_std_z_LSB=0, hysteresis_frac=0)
+    tr = Transducer.from_params(prm, spec=hand, seed=0)
+    f = np.random.default_rng(1).uniform(0, 1, (368, 3))
+    got = tr.transduce(f)
+    sp = tr.spread @ f
+    ref = np.zeros((368, 3))
+    for i in range(368):
+        v = sp[i].copy()
+        for j in range(368):
+            v[:2] += tr.poisson[i, j] * sp[j, 2]
+        ref[i] = tr.coupling[i] @ v
+    np.testing.assert_allclose(got, ref, atol=1e-12)

@@ -1,0 +1,116 @@
+"""`twin collect` (parallel, resumable trial collection) and `twin export` (LeRobot v3.0)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("collect", help="run many trials (processes or Ray) into trial files, resumably",
+                       description="Run trials into OUT (one HDF5 file each). Re-running the same command "
+                                   "resumes: finished files are verified and skipped.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (trial files, collect.toml, report)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's 240-trial plan (4 objects x 60; long ones at 45/90/135 deg)")
+    p.add_argument("--objects", nargs="+", metavar="NAME", help="objects (e.g. corrugated_box sponge)")
+    p.add_argument("--orientations", nargs="+", type=float, metavar="DEG", default=None,
+                   help="initial object orientations in deg (default 90)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 per object x orientation (default 1)")
+    g.add_argument("--seed-list", nargs="+", type=int, metavar="S", help="explicit seeds")
+    p.add_argument("--controller", default="demo", help="controller name passed to the runner (default demo)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="runner option (value parsed as JSON if possible), repeatable; part of the file name")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1; 0 = in-process)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run on Ray: 'local' (private instance), 'auto', 'HOST:PORT' or 'ray://HOST:PORT'")
+    p.add_argument("--max-tasks-per-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--runner", default=None, help=argparse.SUPPRESS)  # advanced: module:function
+    p.set_defaults(func=run_collect)
+
+    e = sub.add_parser("export", help="export trial files (LeRobot v3.0 dataset)")
+    e.add_argument("--lerobot", required=True, metavar="DIR", help="write a LeRobot v3.0 dataset to DIR")
+    e.add_argument("sources", nargs="+", metavar="TRIAL_SOURCES", help="trial files, folders or glob patterns")
+    e.add_argument("--tactile", choices=("raw", "tokens"), default="raw",
+                   help="observation.tactile as 1104 raw counts (default) or the 912 token vector")
+    e.add_argument("--task", default=None, metavar="TEMPLATE",
+                   help="task text template ({object}, {object_words}, {orientation_deg}, {domain})")
+    e.add_argument("--only-success", action="store_true", help="drop trials the evaluator marked unsuccessful")
+    e.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
+    e.add_argument("--no-progress", action="store_true")
+    e.set_defaults(func=run_export)
+
+
+def _parse_options(items: list[str]) -> dict:
+    out = {}
+    for it in items:
+        k, sep, v = it.partition("=")
+        if not sep or not k:
+            raise SystemExit(f"twin collect: --option expects KEY=VALUE, got {it!r}")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def build_plan(args: argparse.Namespace):
+    from twin.data.collect import paper_plan, plan_tasks
+
+    options = _parse_options(args.option)
+    if args.paper:
+        if args.objects or args.orientations or args.seeds or args.seed_list:
+            raise SystemExit("twin collect: --paper fixes objects, orientations and seeds; drop those options")
+        return paper_plan(controller=args.controller, options=options)
+    if not args.objects:
+        raise SystemExit("twin collect: give --objects NAME ... or --paper")
+    seeds = args.seed_list if args.seed_list else (args.seeds if args.seeds else 1)
+    return plan_tasks(args.objects, args.orientations or [90.0], seeds, controller=args.controller, options=options)
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    from twin.data.collect import DEFAULT_RUNNER, CollectError, collect
+
+    try:
+        tasks = build_plan(args)
+    except ValueError as exc:
+        print(f"twin collect: {exc}", file=sys.stderr)
+        return 2
+    if args.dry_run:
+        for t in tasks:
+            print(t.filename())
+        print(f"{len(tasks)} trials", file=sys.stderr)
+        return 0
+    config = {"argv": sys.argv[1:], "paper": bool(args.paper)}
+    try:
+        report = collect(tasks, args.out, runner=args.runner or DEFAULT_RUNNER, workers=args.workers,
+                         ray_address=args.ray, progress=not args.no_progress,
+                         max_tasks_per_child=args.max_tasks_per_child, config=config)
+    except CollectError as exc:
+        print(f"twin collect: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=1, default=str))
+    else:
+        print(report.format())
+    return 0 if report.ok else 1
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from twin.data.lerobot import DEFAULT_TASK, ExportError, export_lerobot
+    from twin.data.trial import TrialError
+
+    try:
+        info = export_lerobot(args.sources, args.lerobot, tactile=args.tactile, task_template=args.task or DEFAULT_TASK,
+                              overwrite=args.overwrite, only_success=args.only_success,
+                              progress=not args.no_progress)
+    except (ExportError, TrialError, FileNotFoundError) as exc:
+        print(f"twin export: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote LeRobot {info['codebase_version']} dataset {args.lerobot}: {info['total_episodes']} episodes, "
+          f"{info['total_frames']} frames at {info['fps']} fps")
+    return 0

@@ -1,0 +1,108 @@
+"""``twin bench`` section ``tactile``: emulation cost per sensor sample vs physics cost per control tick.
+
+Both are measured in the same run on the same scene. The physics tick is ``SUBSTEPS`` physics
+steps (here 240 Hz physics and a 20 Hz control tick, one sensor sample per tick, as in the paper logs; the
+World sets its own ``substeps_per_tick``). The emulation is everything a sample costs: link
+poses, contact query, field, transducer (all 368 taxels).
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+from twin.hand import load_hand
+from twin.tactile.field import BodyRef, ContactField
+from twin.tactile.scenes import make_hand_scene, make_sphere, make_sponge, module_frame, only_collide_with, \
+    write_box_vtk
+from twin.tactile.transducer import load_transducer
+
+SUBSTEPS = 12  # 240 Hz physics, 20 Hz control tick = one 20 Hz sensor sample per tick
+
+
+def _time(fn, n: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def _rigid(spec, n_phys: int, n_emu: int) -> dict:
+    sc = make_hand_scene(spec, q_rad=spec.home_rad)
+    cid = sc.client_id
+    c, nrm, _, _ = module_frame(sc, "10")
+    s = make_sphere(cid, 0.006, c + nrm * 0.006, mass_kg=0.02)
+    only_collide_with(sc, s, ["link_1.0"])
+    field = ContactField(cid, sc.hand_id, sc.link_index, spec)
+    tr = load_transducer(spec=spec, seed=0)
+    bodies = [BodyRef(s, False, float("inf"), 0.8)]
+
+    def tick():
+        for _ in range(SUBSTEPS):
+            pos = p.getBasePositionAndOrientation(s, physicsClientId=cid)[0]
+            p.applyExternalForce(s, -1, list(-nrm * 2.0), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+
+    for _ in range(30):
+        tick()
+    phys = _time(tick, n_phys)
+    emu = _time(lambda: tr.forward(field.compute(bodies), 0.0), n_emu)
+    lit = int((field.compute(bodies)[:, 2] > 0).sum())
+    p.disconnect(physicsClientId=cid)
+    return {"physics_ms_per_tick": phys * 1e3, "emulation_ms_per_sample": emu * 1e3, "taxels_lit": lit}
+
+
+def _soft(spec, n_phys: int, n_emu: int) -> dict:
+    sc = make_hand_scene(spec, deformable=True, timestep_s=0.004)
+    cid = sc.client_id
+    c, nrm, _, _ = module_frame(sc, "10")
+    with tempfile.TemporaryDirectory() as d:
+        vtk = write_box_vtk(Path(d) / "sponge.vtk", (0.012, 0.025, 0.025), (3, 5, 5))
+        sp = make_sponge(cid, vtk, c + nrm * 0.0058, young_Pa=1000.0)
+    nodes = np.array(p.getMeshData(sp, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
+    far = np.flatnonzero((nodes - c) @ nrm > ((nodes - c) @ nrm).max() - 1e-4)
+    for k in far:
+        p.createSoftBodyAnchor(sp, int(k), -1, -1, physicsClientId=cid)
+    field = ContactField(cid, sc.hand_id, sc.link_index, spec)
+    field.capture_soft_rest(sp)
+    tr = load_transducer(spec=spec, seed=0)
+    bodies = [BodyRef(sp, True, 300.0, 0.8)]
+
+    def tick():
+        for _ in range(SUBSTEPS):
+            p.stepSimulation(physicsClientId=cid)
+
+    for _ in range(5):
+        tick()
+    phys = _time(tick, n_phys)
+    emu = _time(lambda: tr.forward(field.compute(bodies), 0.0), n_emu)
+    lit = int((field.compute(bodies)[:, 2] > 0).sum())
+    p.disconnect(physicsClientId=cid)
+    return {"physics_ms_per_tick": phys * 1e3, "emulation_ms_per_sample": emu * 1e3, "taxels_lit": lit}
+
+
+def bench(quick: bool = False) -> dict:
+    """Emulation ms per sample, physics ms per tick, and their ratio, for a rigid and a soft scene."""
+    spec = load_hand()
+    n_phys, n_emu = (20, 20) if quick else (100, 100)
+    out: dict = {"substeps_per_tick": SUBSTEPS}
+    for name, fn in (("rigid", _rigid), ("soft", _soft)):
+        print(f"[bench] tactile {name} ...", file=sys.stderr, flush=True)
+        r = fn(spec, n_phys if name == "rigid" else max(5, n_phys // 4), n_emu)
+        out[f"{name}_physics_ms_per_tick"] = round(r["physics_ms_per_tick"], 3)
+        out[f"{name}_emulation_ms_per_sample"] = round(r["emulation_ms_per_sample"], 3)
+        out[f"{name}_ratio_emulation_per_physics_tick"] = round(r["emulation_ms_per_sample"] / r["physics_ms_per_tick"],
+                                                                3)
+        out[f"{name}_taxels_lit"] = r["taxels_lit"]
+    out["target_ratio"] = 0.15
+    out["goal_ratio"] = 0.05
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(bench(quick="--quick" in sys.argv))
