@@ -111,7 +111,7 @@ class SimBackend(HandBackend):
         sp = self.world.scene_params()
         return {
             "domain": "sim", "control_hz": self.control_hz, "object": sp.get("object", ""),
-            "orientation_deg": sp.get("yaw_deg", float("nan")), "seed": self._seed if self._seed is not None else -1,
+            "orientation_deg": sp.get("yaw_deg_nominal", sp.get("yaw_deg", float("nan"))), "seed": self._seed if self._seed is not None else -1,
             "transducer_id": self.sensor.param_id, "params": {"scene": sp, "backend": _asdict(self.config)},
         }
 

@@ -48,7 +48,7 @@ def _summary(trial, path: Path) -> str:
 
     m = trial.meta
     lines = [f"trial      {path}",
-             f"backend    {m.domain}   controller {m.controller}   ticks {trial.n_ticks} ({trial.time_s[-1]:.2f} s)"]
+             f"domain     {m.domain}   controller {m.controller}   ticks {trial.n_ticks} ({trial.time_s[-1]:.2f} s)"]
     if m.object:
         lines.append(f"object     {m.object}   orientation {m.orientation_deg:g}°   seed {m.seed}")
     tac = trial.tactile_counts.astype(np.int32)

@@ -1,0 +1,211 @@
+"""The paper's objects as data: one TOML file per object in ``objects/``, validated on load.
+
+File format (all lengths in m, object frame: x = the long axis, z up, origin = bounding-box centre)::
+
+    name = "corrugated_box"
+    category = "trained"            # trained | untrained | irregular
+    long = true                     # long object: the ±15° orientation criterion applies
+    soft = false                    # true: a PyBullet FEM deformable (needs [soft_params])
+    shape = "box"                   # box | cylinder | sphere | ellipsoid | compound
+    size_m = [0.20, 0.06, 0.05]     # box: full extents; sphere/ellipsoid: diameters;
+                                    # cylinder: extents with the axis along `axis`
+    axis = "x"                      # cylinder axis (x or z)
+    mass_kg = 0.12
+    friction = 0.6                  # lateral friction coefficient against the hand
+    notes = "why these numbers"
+    [[parts]]                       # compound only: rigid primitives in the object frame
+    shape = "sphere"; size_m = [..]; pos_m = [..]
+    [soft_params]                   # soft only (Neo-Hookean FEM, see twin.sim.softmesh)
+    grid = [5, 4, 3]; mu_Pa = 3000.0; lambda_Pa = 3000.0; damping = 0.01; collision_margin_m = 0.003
+
+``load_object_spec(name_or_path)`` raises :class:`ObjectSpecError` naming the file and the field.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from twin.assets import asset_dir
+from twin.config import ConfigError, load_config
+
+SHAPES = ("box", "cylinder", "sphere", "ellipsoid", "compound")
+PART_SHAPES = ("box", "cylinder", "sphere", "ellipsoid")
+SOFT_SHAPES = ("box", "cylinder", "sphere", "ellipsoid")
+CATEGORIES = ("trained", "untrained", "irregular")
+
+
+class ObjectSpecError(ConfigError):
+    """A malformed object file (ConfigError, hence ValueError); the message names the file and field."""
+
+
+def _check_size(size, where: str) -> None:
+    if len(size) != 3:
+        raise ValueError(f"{where}: expected 3 values, got {len(size)}")
+    if any(not s > 0 for s in size):
+        raise ValueError(f"{where}: sizes must be > 0, got {list(size)}")
+
+
+@dataclass(frozen=True)
+class PartSpec:
+    """One rigid primitive of a compound object; pos_m (3,) in the object frame."""
+
+    shape: str
+    size_m: tuple[float, float, float]
+    pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    axis: str = "x"
+
+    def validate(self) -> None:
+        if self.shape not in PART_SHAPES:
+            raise ValueError(f"shape: unknown part shape {self.shape!r}; expected one of {PART_SHAPES}")
+        _check_size(self.size_m, "size_m")
+        if self.axis not in ("x", "z"):
+            raise ValueError(f"axis: must be 'x' or 'z', got {self.axis!r}")
+
+
+@dataclass(frozen=True)
+class SoftParams:
+    """Neo-Hookean FEM parameters (PyBullet loadSoftBody); grid = tet-grid nodes per axis."""
+
+    grid: tuple[int, int, int] = (4, 3, 3)
+    mu_Pa: float = 3000.0
+    lambda_Pa: float = 3000.0
+    damping: float = 0.01
+    collision_margin_m: float = 0.003
+    use_face_contact: bool = True
+
+    def validate(self) -> None:
+        if len(self.grid) != 3 or any(g < 2 for g in self.grid):
+            raise ValueError(f"grid: need 3 node counts >= 2, got {list(self.grid)}")
+        for name in ("mu_Pa", "lambda_Pa"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.damping < 0:
+            raise ValueError(f"damping: must be >= 0, got {self.damping}")
+        if not 0 < self.collision_margin_m < 0.02:
+            raise ValueError(f"collision_margin_m: must be in (0, 0.02), got {self.collision_margin_m}")
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object (see module doc for the file format)."""
+
+    name: str
+    category: str
+    long: bool
+    soft: bool
+    shape: str
+    size_m: tuple[float, float, float]
+    mass_kg: float
+    friction: float
+    axis: str = "x"
+    spinning_friction: float = 0.001
+    rolling_friction: float = 0.0005
+    parts: tuple[PartSpec, ...] = ()
+    soft_params: SoftParams | None = None
+    notes: str = ""
+    source: str = ""
+
+    def validate(self) -> None:
+        if not self.name:
+            raise ValueError("name: must not be empty")
+        if self.category not in CATEGORIES:
+            raise ValueError(f"category: unknown category {self.category!r}; expected one of {CATEGORIES}")
+        if self.shape not in SHAPES:
+            raise ValueError(f"shape: unknown shape {self.shape!r}; expected one of {SHAPES}")
+        _check_size(self.size_m, "size_m")
+        if not self.mass_kg > 0:
+            raise ValueError(f"mass_kg: must be > 0, got {self.mass_kg}")
+        if not self.friction >= 0:
+            raise ValueError(f"friction: must be >= 0, got {self.friction}")
+        if self.axis not in ("x", "z"):
+            raise ValueError(f"axis: must be 'x' or 'z', got {self.axis!r}")
+        if self.shape == "compound" and not self.parts:
+            raise ValueError("parts: a compound object needs at least one [[parts]] entry")
+        if self.soft:
+            if self.soft_params is None:
+                raise ValueError("soft_params: a soft object needs a [soft_params] table")
+            if self.shape not in SOFT_SHAPES:
+                raise ValueError(f"shape: soft objects must be one of {SOFT_SHAPES}, got {self.shape!r}")
+
+    # ------------------------------------------------------------------ geometry
+    def _primitive_mesh(self, shape: str, size, pos, axis: str):
+        import trimesh
+
+        size = np.asarray(size, dtype=float)
+        if shape == "box":
+            m = trimesh.creation.box(extents=size)
+        elif shape in ("sphere", "ellipsoid"):
+            m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+            m.apply_scale(size / 2.0)
+        elif shape == "cylinder":
+            if axis == "x":
+                m = trimesh.creation.cylinder(radius=size[1] / 2, height=size[0], sections=24)
+                m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+            else:
+                m = trimesh.creation.cylinder(radius=size[0] / 2, height=size[2], sections=24)
+        else:  # pragma: no cover - validated
+            raise ValueError(shape)
+        m.apply_translation(np.asarray(pos, dtype=float))
+        return m
+
+    def tet_mesh(self):
+        """The soft object's rest tet mesh (``twin.sim.softmesh.TetMesh``), object frame."""
+        if not self.soft or self.soft_params is None:
+            raise ValueError(f"{self.name}: not a soft object")
+        return _tet_mesh_cached(self.shape, tuple(self.size_m), tuple(self.soft_params.grid), self.axis)
+
+    def visual_mesh(self):
+        """Rest geometry as a ``trimesh.Trimesh`` in the object frame (m)."""
+        import trimesh
+
+        if self.soft:
+            tm = self.tet_mesh()
+            return trimesh.Trimesh(vertices=tm.nodes.copy(), faces=tm.faces.copy(), process=False)
+        if self.shape == "compound":
+            return trimesh.util.concatenate([self._primitive_mesh(p.shape, p.size_m, p.pos_m, p.axis)
+                                             for p in self.parts])
+        return self._primitive_mesh(self.shape, self.size_m, (0, 0, 0), self.axis)
+
+    def render_faces(self) -> np.ndarray:
+        """(F, 3) int surface triangles indexing the node array of ``World.soft_nodes()`` (soft only)."""
+        return self.tet_mesh().faces.copy()
+
+    def rest_bottom_m(self) -> float:
+        """Depth (m, > 0) of the lowest point below the object-frame origin."""
+        return float(-self.visual_mesh().bounds[0, 2])
+
+
+@lru_cache(maxsize=32)
+def _tet_mesh_cached(shape: str, size, grid, axis: str):
+    from twin.sim.softmesh import make_tet_mesh
+
+    kind = "ellipsoid" if shape == "sphere" else shape
+    if shape == "cylinder" and axis != "x":
+        raise ValueError("soft cylinders must have axis = 'x'")
+    return make_tet_mesh(kind, size, grid)
+
+
+def objects_dir() -> Path:
+    return asset_dir("objects")
+
+
+def list_objects() -> list[str]:
+    """Names of the shipped objects (``objects/*.toml``), sorted."""
+    return sorted(p.stem for p in objects_dir().glob("*.toml"))
+
+
+def load_object_spec(name_or_path: str | os.PathLike) -> ObjectSpec:
+    """Load and validate one object (a shipped name such as ``"sponge"`` or a path to a TOML file)."""
+    s = str(name_or_path)
+    path = Path(s) if (s.endswith(".toml") or os.sep in s) else objects_dir() / f"{s}.toml"
+    if not path.is_file():
+        raise ObjectSpecError(f"{path}: object file not found (known: {', '.join(list_objects())})")
+    try:
+        spec = load_config(ObjectSpec, path)
+    except ConfigError as exc:
+        raise ObjectSpecError(str(exc)) from exc
+    return ObjectSpec(**{**spec.__dict__, "source": str(path)})
