@@ -1,0 +1,81 @@
+import subprocess
+import sys
+
+import numpy as np
+
+from twin.backends.base import HandBackend, Observation
+from twin.control.base import Controller
+from twin.data.trial import read_trial
+from twin.learn.policy import PolicyController, load_policy
+
+
+class ReplayHand(HandBackend):
+    """A minimal HandBackend that replays a recorded trial (for the controller loop, no physics)."""
+
+    def __init__(self, spec, trial):
+        self.spec, self.trial, self.k, self.commands = spec, trial, 0, []
+
+    def _obs(self) -> Observation:
+        t, k = self.trial, min(self.k, self.trial.n_ticks - 1)
+        return Observation.build(self.spec, t.time_s[k], t.joint_pos_rad[k], t.joint_vel_rad_s[k], t.tactile_counts[k])
+
+    def reset(self, *, seed=None, scene=None):
+        self.k = 0
+        return self._obs()
+
+    def observe(self):
+        return self._obs()
+
+    def command(self, leader_targets_rad):
+        self.commands.append(np.asarray(leader_targets_rad).copy())
+
+    def step(self):
+        self.k += 1
+        return self._obs()
+
+
+def _loop(pol, hand, n):
+    obs = hand.reset(seed=0)
+    pol.reset(hand.metadata())
+    for _ in range(n):
+        hand.command(pol.act(obs))
+        obs = hand.step()
+    return np.array(hand.commands)
+
+
+def test_policy_runs_through_a_hand_backend(trained_run, trial_dirs, hand):
+    trial = read_trial(sorted(trial_dirs["sim"].glob("*.h5"))[0])
+    pol = load_policy(trained_run.best, closed_loop_ratio=0.5)
+    assert isinstance(pol, Controller) and pol.name == "policy"
+    cmds = _loop(pol, ReplayHand(hand, trial), 30)
+    assert cmds.shape == (30, 16) and np.isfinite(cmds).all()
+    assert np.all(cmds >= hand.lower_rad - 1e-9) and np.all(cmds <= hand.upper_rad + 1e-9)
+    assert np.ptp(cmds, axis=0).max() > 0  # it reacts over time
+    # reset -> the same episode again
+    assert np.allclose(_loop(pol, ReplayHand(hand, trial), 30), cmds)
+    # the first tick is fully observed (any ratio); later ticks mix prediction and observation
+    open_loop = _loop(PolicyController(trained_run.best, closed_loop_ratio=0.0), ReplayHand(hand, trial), 30)
+    assert np.allclose(open_loop[0], cmds[0], atol=1e-6)
+    assert not np.allclose(open_loop[5:], cmds[5:], atol=1e-6)
+
+
+def test_policy_equals_teacher_forced_model_at_ratio_zero(trained_run, trial_dirs, hand):
+    import torch
+
+    from twin.learn.checkpoint import load_trained
+    from twin.learn.data import collate, sequence_from_trial
+
+    trial = read_trial(sorted(trial_dirs["real"].glob("*.h5"))[0])
+    cmds = _loop(PolicyController(trained_run.best, closed_loop_ratio=0.0, clip_to_limits=False),
+                 ReplayHand(hand, trial), 20)
+    model, norm, _ = load_trained(trained_run.best)
+    b = collate([sequence_from_trial(trial, hand)], norm)
+    with torch.no_grad():
+        out = model.forward_sequence(torch.from_numpy(b.tactile), torch.from_numpy(b.joint))
+    ref = norm.inverse("leader", out.leader[0, :20].double().numpy())
+    assert np.allclose(cmds, ref, atol=1e-4)
+
+
+def test_policy_module_does_not_import_pybullet():
+    code = "import sys, twin.learn.policy, twin.learn.train; sys.exit(int('pybullet' in sys.modules))"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

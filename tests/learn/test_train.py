@@ -1,0 +1,115 @@
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from twin.config import load_config
+from twin.learn.data import SourceConfig
+from twin.learn.train import OptimConfig, TrainConfig, fit_normalizer, train
+
+TRAINING = Path(__file__).resolve().parents[2] / "training"
+
+
+def test_overfits_four_short_sim_trials(tmp_path, hand, trial_dirs):
+    """4 structured sim trials, T = 40: the training loss falls >= 10x (lr 1e-3 to stay well under a minute)."""
+    cfg = TrainConfig(out_dir=str(tmp_path / "ovf"))
+    cfg.data.sources = [SourceConfig(path=str(trial_dirs["sim"] / "sim_00[0-3]_*.h5"), weight=1.0)]
+    cfg.data.val_fraction = 0.0
+    cfg.optim = OptimConfig(steps=80, batch_size=4, lr=1e-3, log_every=1, val_every=0, ckpt_every=0, device="cpu")
+    res = train(cfg, progress=False, tensorboard=False)
+    first, last = res.train_loss[0], float(np.mean(res.train_loss[-5:]))
+    print(f"overfit: loss {first:.4f} -> {last:.4f} ({first / last:.1f}x)")
+    assert first / last >= 10.0
+
+
+def test_outputs_checkpoint_config_and_per_domain_logs(trained_run, trial_dirs):
+    out = trained_run.out_dir
+    for name in ("config.toml", "model.json", "normalizer.json", "last.pt", "best.pt", "metrics.csv"):
+        assert (out / name).is_file(), name
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    blob = torch.load(out / "last.pt", weights_only=True)
+    assert blob["step"] == 12 and "head_tactile.weight" in blob["model"]
+    cfg = load_config(TrainConfig, out / "config.toml")  # the saved config loads back
+    assert cfg.optim.steps == 12 and len(cfg.data.sources) == 2 and cfg.model.kind == "vit_lstm"
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    val_domains = {r["domain"] for r in rows if r["split"] == "val"}
+    assert val_domains == {"sim", "real", "all"}
+    assert {r["domain"] for r in rows if r["split"] == "train"} >= {"sim", "real", "all"}
+    for r in rows:
+        assert all(math.isfinite(float(r[k])) for k in ("loss", "joint", "leader", "tactile"))
+    assert set(trained_run.val) == {"sim", "real", "all"}
+
+
+def test_normalizer_fitted_on_training_split_only(trained_run, hand):
+    from twin.data.trial import read_trial
+    from twin.learn.data import DataConfig, load_mixed, sequence_from_trial
+    from twin.learn.normalizer import Normalizer
+
+    cfg = load_config(TrainConfig, trained_run.out_dir / "config.toml")
+    ds = load_mixed(cfg.data, hand, progress=False)
+    saved = Normalizer.load(trained_run.out_dir / "normalizer.json")
+    ref = fit_normalizer(ds.training_sequences())
+    for m in ("joint", "leader", "tactile"):
+        assert np.array_equal(saved.bounds[m].lo, ref.bounds[m].lo)
+        assert np.array_equal(saved.bounds[m].hi, ref.bounds[m].hi)
+    with_val = fit_normalizer(ds.training_sequences() + ds.val_sequences())
+    assert not np.array_equal(with_val.bounds["tactile"].hi, saved.bounds["tactile"].hi)
+
+
+def test_resume_continues(trained_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "resumed"
+    shutil.copytree(trained_run.out_dir, run)
+    cfg = load_config(TrainConfig, run / "config.toml")
+    res = train(cfg, out_dir=run, steps=14, resume=True, progress=False, tensorboard=False)
+    assert res.step == 14
+    assert torch.load(run / "last.pt", weights_only=True)["step"] == 14
+    try:
+        train(cfg, out_dir=run, steps=16, resume=False, progress=False, tensorboard=False)
+    except FileExistsError as exc:
+        assert "last.pt" in str(exc)
+    else:
+        raise AssertionError("a fresh run over an existing one must refuse")
+
+
+def test_shipped_configs_load_and_smoke_trains(tmp_path, trial_dirs):
+    from twin.cli import main
+    from twin.config import save_config
+    from twin.learn.train import load_train_config
+
+    kinds = {n: load_train_config(TRAINING / f"{n}.toml").model.kind for n in ("vit_lstm", "lstm_only", "vit_only")}
+    assert kinds == {"vit_lstm": "vit_lstm", "lstm_only": "lstm_only", "vit_only": "vit_only"}
+    cfg = load_train_config(TRAINING / "smoke.toml")
+    cfg.data.sources[0].path = str(trial_dirs["sim"])
+    cfg.data.sources[1].path = str(trial_dirs["real"])
+    cfg.optim.steps = 4
+    cfg.optim.device = "cpu"
+    save_config(cfg, tmp_path / "smoke.toml")
+    assert main(["train", "--config", str(tmp_path / "smoke.toml"), "--out", str(tmp_path / "smoke_run"),
+                 "--no-progress"]) == 0
+    assert (tmp_path / "smoke_run" / "best.pt").is_file()
+    bad = tmp_path / "bad.toml"
+    bad.write_text('out_dir = "x"\n[optim]\nlearning_rate = 1.0\n')
+    assert main(["train", "--config", str(bad)]) == 2
+
+
+def test_autocast_path_matches_fp32(hand):
+    """The mixed-precision code path (bf16 autocast, as on CUDA; exercised here on CPU) is finite and close."""
+    from twin.learn.data import collate, sequence_from_trial
+    from twin.learn.model import build_model
+    from twin.learn.synthetic import synthetic_trial
+    from twin.learn.train import batch_to_device, compute_loss
+
+    seqs = [sequence_from_trial(synthetic_trial(hand, n_ticks=16, seed=i), hand) for i in range(2)]
+    t = batch_to_device(collate(seqs, fit_normalizer(seqs)), torch.device("cpu"))
+    torch.manual_seed(0)
+    m = build_model()
+    k = {"joint": 0.1, "leader": 0.1, "tactile": 0.1}
+    a = compute_loss(m, t, k).total
+    b = compute_loss(m, t, k, amp_dtype=torch.bfloat16).total
+    assert b.dtype == torch.float32 and abs(float(a.detach()) - float(b.detach())) < 1e-2 * float(a.detach())
+    b.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in m.parameters())
