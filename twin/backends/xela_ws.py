@@ -1,0 +1,248 @@
+"""xela_server WebSocket client (facts §3): ``ws://host:5000``, a Welcome message, then JSON frames.
+
+:class:`XelaClient` runs an asyncio loop in one daemon thread (``xela-ws``). It connects,
+skips the Welcome message, parses every frame with the ONE parser
+(:func:`twin.tactile.xela.parse_frame`) and keeps the latest good frame with its receive time.
+Bad frames (invalid JSON, wrong taxel count, bad hex...) and stale frames (message counter not
+increasing, or, optionally, a sender clock too far from ours) are counted and recorded, never
+raised. A lost connection is retried with exponential backoff. Readers on other threads only
+read immutable snapshots (:class:`XelaSample`, :class:`XelaStats`).
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+from twin.tactile.xela import N_TAXELS, FrameError, XelaFrame, parse_frame
+
+try:  # websockets >= 13
+    from websockets.asyncio.client import connect as _ws_connect
+except ImportError:  # pragma: no cover - websockets 12 legacy API
+    from websockets import connect as _ws_connect  # type: ignore[no-redef]
+
+DEFAULT_PORT = 5000
+
+
+def _connect_kwargs() -> dict:
+    """No compression (xela_server does not use it), and no system proxy for a lab-LAN sensor."""
+    import inspect
+
+    try:
+        params = inspect.signature(_ws_connect.__init__).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        params = {}
+    kw: dict = {"compression": None}
+    if "proxy" in params:  # websockets >= 15 honours *_proxy env variables by default
+        kw["proxy"] = None
+    return kw
+
+
+@dataclass(frozen=True)
+class XelaSample:
+    """The latest good frame; ``rx_time_s`` host monotonic receive time, ``rx_wall_s`` time.time()."""
+
+    frame: XelaFrame
+    seq: int
+    rx_time_s: float
+    rx_wall_s: float
+
+
+@dataclass(frozen=True)
+class XelaStats:
+    """Counters since start."""
+
+    url: str
+    connected: bool
+    connects: int
+    disconnects: int
+    frames: int  # good frames
+    bad_frames: int  # FrameError (invalid JSON, wrong count, bad hex, ...)
+    stale_frames: int  # counter not increasing / sender clock too old
+    welcome: dict | None
+    last_error: str | None
+
+
+class XelaClient:
+    """Background xela_server client. ``url`` overrides ``host``/``port`` (default ws://host:5000).
+
+    ``max_clock_skew_s`` > 0 also rejects frames whose sender ``time`` differs from our clock by
+    more than that (only meaningful when the server runs on a synchronised clock); 0 disables.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, url: str | None = None,
+                 n_taxels: int = N_TAXELS, sensor: str = "1", open_timeout_s: float = 1.0,
+                 reconnect_min_s: float = 0.05, reconnect_max_s: float = 1.0, max_clock_skew_s: float = 0.0):
+        self.url = url or f"ws://{host}:{int(port)}"
+        self.n_taxels, self.sensor = int(n_taxels), str(sensor)
+        self.open_timeout_s = float(open_timeout_s)
+        self.reconnect_min_s, self.reconnect_max_s = float(reconnect_min_s), float(reconnect_max_s)
+        self.max_clock_skew_s = float(max_clock_skew_s)
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._task: asyncio.Task | None = None
+        self._stopping = False
+        self._cv = threading.Condition()
+        self._latest: XelaSample | None = None
+        self._seq = 0
+        self._last_counter: int | None = None
+        self._n = collections.Counter()
+        self._connected = False
+        self._welcome: dict | None = None
+        self._last_error: str | None = None
+        self.errors: collections.deque[str] = collections.deque(maxlen=64)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "XelaClient":
+        """Start the background thread (connects and reconnects on its own)."""
+        if self._thread is not None:
+            return self
+        self._stopping = False
+        ready = threading.Event()
+        self._thread = threading.Thread(target=self._thread_main, args=(ready,), name="xela-ws", daemon=True)
+        self._thread.start()
+        ready.wait(2.0)
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Close the connection and stop the thread (idempotent)."""
+        self._stopping = True
+        loop, task = self._loop, self._task
+        if loop is not None and task is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(task.cancel)
+            except RuntimeError:
+                pass
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+        self._thread = None
+
+    def __enter__(self) -> "XelaClient":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------ readers
+    def latest(self) -> XelaSample | None:
+        """The latest good frame (None before the first)."""
+        return self._latest
+
+    def age_s(self, now: float | None = None) -> float:
+        """Seconds (monotonic) since the latest good frame arrived; inf before the first."""
+        s = self._latest
+        if s is None:
+            return math.inf
+        return (time.monotonic() if now is None else now) - s.rx_time_s
+
+    def wait_for_frame(self, timeout_s: float, after_seq: int | None = None) -> XelaSample:
+        """Block until a good frame newer than ``after_seq`` (default: the current one) arrives.
+
+        Raises TimeoutError naming the URL and the last error.
+        """
+        after = self._seq if after_seq is None else after_seq
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while self._latest is None or self._latest.seq <= after:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no xela frame from {self.url} within {timeout_s:.2f} s"
+                                       f" (last error: {self._last_error})")
+                self._cv.wait(min(left, 0.05))
+            return self._latest
+
+    def stats(self) -> XelaStats:
+        n = self._n
+        return XelaStats(self.url, self._connected, n["connects"], n["disconnects"], n["frames"], n["bad"],
+                         n["stale"], self._welcome, self._last_error)
+
+    # ------------------------------------------------------------------ internals
+    def _record(self, err: str) -> None:
+        self._last_error = err
+        self.errors.append(err)
+
+    def _thread_main(self, ready: threading.Event) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            self._task = loop.create_task(self._main())
+            ready.set()
+            loop.run_until_complete(self._task)
+        except asyncio.CancelledError:
+            pass
+        except Exception as exc:  # noqa: BLE001
+            self._record(f"client loop died: {exc!r}")
+        finally:
+            self._connected = False
+            try:
+                loop.run_until_complete(loop.shutdown_asyncgens())
+            finally:
+                loop.close()
+            ready.set()
+
+    async def _main(self) -> None:
+        backoff = self.reconnect_min_s
+        while not self._stopping:
+            try:
+                async with _ws_connect(self.url, open_timeout=self.open_timeout_s, max_size=None,
+                                       close_timeout=0.2, **_connect_kwargs()) as ws:
+                    self._n["connects"] += 1
+                    self._connected = True
+                    self._last_counter = None
+                    backoff = self.reconnect_min_s
+                    async for text in ws:
+                        self._handle(text)
+                self._record(f"{self.url}: server closed the connection")
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - refused, reset, handshake, timeout: retry
+                self._record(f"{self.url}: {type(exc).__name__}: {exc}")
+            if self._connected:
+                self._n["disconnects"] += 1
+            self._connected = False
+            if self._stopping:
+                break
+            await asyncio.sleep(backoff)
+            backoff = min(2 * backoff, self.reconnect_max_s)
+
+    def _handle(self, text: str | bytes) -> None:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8", errors="replace")
+        if len(text) < 4096 and "Welcome" in text:
+            try:
+                doc = json.loads(text, strict=False)
+            except ValueError:
+                doc = None
+            if isinstance(doc, dict) and doc.get("message") == "Welcome":
+                self._welcome = doc
+                return
+        src = f"{self.url} frame #{self._n['frames'] + self._n['bad'] + self._n['stale'] + 1}"
+        try:
+            frame = parse_frame(text, n_taxels=self.n_taxels, sensor=self.sensor, source=src)
+        except FrameError as exc:
+            self._n["bad"] += 1
+            self._record(str(exc))
+            return
+        if self._last_counter is not None and frame.message <= self._last_counter:
+            self._n["stale"] += 1
+            self._record(f"{src}: stale frame (message {frame.message} <= previous {self._last_counter})")
+            return
+        if self.max_clock_skew_s > 0 and abs(time.time() - frame.time_s) > self.max_clock_skew_s:
+            self._n["stale"] += 1
+            self._record(f"{src}: stale frame (sender time {frame.time_s:.3f} is "
+                         f"{time.time() - frame.time_s:+.3f} s from ours)")
+            return
+        self._last_counter = frame.message
+        with self._cv:
+            self._seq += 1
+            self._latest = XelaSample(frame, self._seq, time.monotonic(), time.time())
+            self._n["frames"] += 1
+            self._cv.notify_all()
