@@ -109,10 +109,14 @@ class SimBackend(HandBackend):
 
     def metadata(self) -> dict[str, Any]:
         sp = self.world.scene_params()
+        pos, quat = self.palm_pose()
         return {
             "domain": "sim", "control_hz": self.control_hz, "object": sp.get("object", ""),
             "orientation_deg": sp.get("yaw_deg_nominal", sp.get("yaw_deg", float("nan"))), "seed": self._seed if self._seed is not None else -1,
-            "transducer_id": self.sensor.param_id, "params": {"scene": sp, "backend": _asdict(self.config)},
+            "transducer_id": self.sensor.param_id,
+            "params": {"scene": sp, "backend": _asdict(self.config), "world": _asdict(self.world.config),
+                       "hand_base_pos_m": pos.tolist(), "hand_base_quat_xyzw": quat.tolist(),
+                       "table_size_m": list(self.world.config.table_size_m)},
         }
 
     # -------------------------------------------------------------- sim-only (evaluator, demonstrator)

@@ -1,0 +1,201 @@
+"""One video frame per trial tick: 3-D view(s) + taxel map + joint strip + text.
+
+Frame layout (W x H = ``config.width`` x ``config.height``; :func:`frame_layout` gives the pixel rects)::
+
+    +-------------------------------+-------------+
+    |                               |  taxel map  |
+    |   3-D view (cameras tiled,    |  (display   |
+    |   row-major)                  |   grid)     |
+    |                               | colour bar  |
+    +-------------------------------+-------------+
+    | joint bars: 16 joints, grouped | text: time, |
+    | by finger; bar = follower,     | object,     |
+    | tick = leader                  | success     |
+    +-------------------------------+-------------+
+
+The side panel is 35 % of W, the strip 25 % of H (at 640 x 480: view 416 x 360, panel 224 x 360,
+strip 640 x 120). With ``overlays=False`` the 3-D view fills the frame.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from twin.render.config import RenderConfig
+from twin.render.scene import Scene, project_points
+from twin.render.taxel_map import (TaxelMapGeometry, draw_colour_bar, draw_taxel_map, force_colours,
+                                   map_geometry, taxel_baseline, taxel_forces_N)
+
+Rect = tuple[int, int, int, int]  # x, y, w, h
+PANEL_RGB = (28, 28, 32)
+TEXT_RGB = (235, 235, 235)
+FOLLOWER_RGB = (90, 200, 120)
+LEADER_RGB = (255, 120, 60)
+FINGER_LABELS = ("index", "middle", "ring", "thumb")
+
+
+@dataclass(frozen=True)
+class FrameLayout:
+    """Pixel rectangles (x, y, w, h) of the frame's parts; ``tiles`` = one rect per camera."""
+
+    width: int
+    height: int
+    view: Rect
+    tiles: tuple[Rect, ...]
+    taxels: Rect | None
+    taxel_map: TaxelMapGeometry | None
+    colour_bar: Rect | None
+    joints: Rect | None
+    text: Rect | None
+
+
+def frame_layout(config: RenderConfig) -> FrameLayout:
+    """Where each part goes for ``config`` (pure function of width, height, cameras, overlays)."""
+    W, H = config.width, config.height
+    if config.overlays:
+        panel_w = int(round(W * 0.35))
+        strip_h = int(round(H * 0.25))
+        view = (0, 0, W - panel_w, H - strip_h)
+        taxels = (W - panel_w, 0, panel_w, H - strip_h)
+        title_h, bar_h = 16, 24
+        grid_rect = (taxels[0] + 4, title_h, panel_w - 8, taxels[3] - title_h - bar_h - 4)
+        geom = map_geometry(grid_rect)
+        bar = (taxels[0] + 12, taxels[3] - bar_h, panel_w - 24, 8)
+        split = int(round(W * 0.6))
+        joints = (0, H - strip_h, split, strip_h)
+        text = (split, H - strip_h, W - split, strip_h)
+    else:
+        view, taxels, geom, bar, joints, text = (0, 0, W, H), None, None, None, None, None
+    n = len(config.cameras)
+    ncols = int(math.ceil(math.sqrt(n)))
+    nrows = int(math.ceil(n / ncols))
+    tw, th = view[2] // ncols, view[3] // nrows
+    tiles = tuple((view[0] + (k % ncols) * tw, view[1] + (k // ncols) * th, tw, th) for k in range(n))
+    return FrameLayout(W, H, view, tiles, taxels, geom, bar, joints, text)
+
+
+def _put(img, text, org, scale=0.38, colour=TEXT_RGB):
+    import cv2
+
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def _fit(text: str, width_px: int, scale: float) -> str:
+    import cv2
+
+    while text and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width_px:
+        text = text[:-2] + "~" if len(text) > 2 else ""
+    return text
+
+
+class FrameRenderer:
+    """Renders full frames of one trial (owns a :class:`Scene`, i.e. one PyBullet client)."""
+
+    def __init__(self, trial, hand, config: RenderConfig) -> None:
+        self.trial = trial
+        self.hand = hand
+        self.config = config
+        self.layout = frame_layout(config)
+        self.scene = Scene(trial, hand, egl=config.egl, shadows=config.shadows)
+        self.baseline = taxel_baseline(trial.tactile_counts, config.baseline)
+        lo, hi = np.asarray(hand.lower_rad, float), np.asarray(hand.upper_rad, float)
+        self._lo, self._span = lo, np.maximum(hi - lo, 1e-6)
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.scene.warnings
+
+    def close(self) -> None:
+        self.scene.close()
+
+    # ------------------------------------------------------------------ frame
+    def render(self, t: int) -> np.ndarray:
+        """Frame of tick ``t``: (H, W, 3) uint8 RGB."""
+        cfg, lay = self.config, self.layout
+        img = np.empty((lay.height, lay.width, 3), np.uint8)
+        img[:] = PANEL_RGB
+        forces = taxel_forces_N(self.trial.tactile_counts[t], self.baseline)
+        self.scene.set_tick(t)
+        taxels_w = self.scene.taxel_world_m() if cfg.hand_glyphs else None
+        for cam, (x, y, w, h) in zip(cfg.cameras, lay.tiles):
+            ci = self.scene.render(cam, w, h)
+            tile = ci.rgb
+            if taxels_w is not None:
+                tile = np.ascontiguousarray(tile)
+                self._draw_glyphs(tile, ci, cam, taxels_w, forces)
+            img[y:y + h, x:x + w] = tile
+        if cfg.overlays:
+            self._draw_taxel_panel(img, forces)
+            self._draw_joints(img, t)
+            self._draw_text(img, t)
+        return img
+
+    def _draw_glyphs(self, tile: np.ndarray, ci, cam, taxels_w: np.ndarray, forces: np.ndarray) -> None:
+        import cv2
+
+        h, w = tile.shape[:2]
+        fz = forces[:, 2]
+        on = np.flatnonzero(fz > 0.05 * self.config.force_max_N)
+        if len(on) == 0:
+            return
+        px, depth = project_points(taxels_w[on], ci.view, ci.proj, w, h, cam.near_m, cam.far_m)
+        cols = force_colours(fz[on], self.config.force_max_N)
+        r = max(2, int(round(min(w, h) / 120)))
+        for k in np.argsort(-depth, kind="stable"):
+            x, y = int(round(px[k, 0])), int(round(px[k, 1]))
+            if not (0 <= x < w and 0 <= y < h) or depth[k] <= 0:
+                continue
+            if depth[k] > ci.depth_m[y, x] + 0.006:  # hidden behind something
+                continue
+            cv2.circle(tile, (x, y), r, tuple(int(c) for c in cols[k]), -1, cv2.LINE_AA)
+
+    def _draw_taxel_panel(self, img: np.ndarray, forces: np.ndarray) -> None:
+        lay = self.layout
+        _put(img, "taxels: normal force, shear", (lay.taxels[0] + 6, 12), 0.36)
+        draw_taxel_map(img, lay.taxel_map, forces, self.config.force_max_N, self.config.shear_max_N)
+        draw_colour_bar(img, lay.colour_bar, self.config.force_max_N)
+
+    def _draw_joints(self, img: np.ndarray, t: int) -> None:
+        import cv2
+
+        x, y, w, h = self.layout.joints
+        top, bottom = y + 16, y + h - 16
+        _put(img, "joints (bar follower, line leader)", (x + 6, y + 12), 0.36)
+        q = (np.asarray(self.trial.joint_pos_rad[t], float) - self._lo) / self._span
+        ql = (np.asarray(self.trial.leader_rad[t], float) - self._lo) / self._span
+        q, ql = np.clip(q, 0, 1), np.clip(ql, 0, 1)
+        group_w = (w - 12) // 4
+        bar_w = max(3, (group_w - 8) // 4 - 2)
+        for g, name in enumerate(FINGER_LABELS):
+            gx = x + 6 + g * group_w
+            for k in range(4):
+                j = g * 4 + k
+                bx = gx + k * (bar_w + 2)
+                cv2.rectangle(img, (bx, top), (bx + bar_w - 1, bottom), (60, 60, 66), -1)
+                fy = int(round(bottom - q[j] * (bottom - top)))
+                cv2.rectangle(img, (bx, fy), (bx + bar_w - 1, bottom), FOLLOWER_RGB, -1)
+                ly = int(round(bottom - ql[j] * (bottom - top)))
+                cv2.line(img, (bx - 1, ly), (bx + bar_w, ly), LEADER_RGB, 2)
+            _put(img, name, (gx, y + h - 4), 0.33)
+
+    def _draw_text(self, img: np.ndarray, t: int) -> None:
+        x, y, w, h = self.layout.text
+        tr, meta = self.trial, self.trial.meta
+        T = tr.n_ticks
+        ori = "-" if not np.isfinite(meta.orientation_deg) else f"{meta.orientation_deg:g} deg"
+        succ = ", ".join(f"{k}={_flag(v)}" for k, v in sorted(meta.success.items())) or "-"
+        lines = [f"t = {float(tr.time_s[t]):7.3f} s", f"tick {t + 1}/{T}  ({meta.domain})",
+                 f"object: {meta.object or '-'}", f"orientation: {ori}", f"success: {succ}"]
+        step = max(12, (h - 8) // len(lines))
+        for i, line in enumerate(lines):
+            _put(img, _fit(line, w - 10, 0.38), (x + 6, y + 14 + i * step), 0.38)
+
+
+def _flag(v) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
