@@ -86,6 +86,33 @@ def _soft(spec, n_phys: int, n_emu: int) -> dict:
     return {"physics_ms_per_tick": phys * 1e3, "emulation_ms_per_sample": emu * 1e3, "taxels_lit": lit}
 
 
+def _world_trial(object_name: str, n_ticks: int) -> dict:
+    """The real trial scene: the sim backend driven by the scripted demonstrator; per tick, the
+    physics (substeps_per_tick engine steps incl. the PD law) and one full sensor sample, timed apart."""
+    from twin.backends import make_backend
+    from twin.control.tasks import make_controller
+
+    with make_backend("sim") as b:
+        obs = b.reset(seed=0, scene=object_name)
+        ctrl = make_controller("demo", b.spec)
+        ctrl.reset(b.metadata())
+        phys = emu = 0.0
+        lit = 0
+        for _ in range(n_ticks):
+            b.command(ctrl.act(obs))
+            t0 = time.perf_counter()
+            for _ in range(b.world.substeps_per_tick):
+                b.world.step_physics()
+            t1 = time.perf_counter()
+            sample = b.sensor.sample_now(b.world.time_s)
+            t2 = time.perf_counter()
+            phys, emu = phys + t1 - t0, emu + t2 - t1
+            lit = max(lit, int((sample.forces_N[:, 2] > 0.01).sum()))
+            obs = b.observe()
+    return {"physics_ms_per_tick": 1e3 * phys / n_ticks, "emulation_ms_per_sample": 1e3 * emu / n_ticks,
+            "taxels_lit": lit}
+
+
 def bench(quick: bool = False) -> dict:
     """Emulation ms per sample, physics ms per tick, and their ratio, for a rigid and a soft scene."""
     spec = load_hand()
@@ -99,6 +126,13 @@ def bench(quick: bool = False) -> dict:
         out[f"{name}_ratio_emulation_per_physics_tick"] = round(r["emulation_ms_per_sample"] / r["physics_ms_per_tick"],
                                                                 3)
         out[f"{name}_taxels_lit"] = r["taxels_lit"]
+    for name, obj in (("trial_rigid", "corrugated_box"), ("trial_soft", "sponge")):
+        print(f"[bench] tactile {name} ({obj}, demonstrator) ...", file=sys.stderr, flush=True)
+        r = _world_trial(obj, 60 if quick else 300)
+        out[f"{name}_physics_ms_per_tick"] = round(r["physics_ms_per_tick"], 3)
+        out[f"{name}_emulation_ms_per_sample"] = round(r["emulation_ms_per_sample"], 3)
+        out[f"{name}_ratio_emulation_per_physics_tick"] = round(r["emulation_ms_per_sample"] / r["physics_ms_per_tick"], 3)
+        out[f"{name}_taxels_lit_max"] = r["taxels_lit"]
     out["target_ratio"] = 0.15
     out["goal_ratio"] = 0.05
     return out

@@ -250,33 +250,51 @@ class ContactField:
 
     # ------------------------------------------------------------------ compute
     def compute(self, bodies: list[BodyRef]) -> np.ndarray:
-        """(368, 3) float64 N per taxel in its frame (x, y shear; z normal >= 0), all bodies summed."""
-        P, Fr = self.taxel_world()
+        """(368, 3) float64 N per taxel in its frame (x, y shear; z normal >= 0), all bodies summed.
+
+        Bodies without contact (and without stuck shear anchors) are skipped before any taxel
+        geometry is computed, so an idle hand costs one ``getContactPoints`` per rigid body.
+        """
         out = np.zeros((self.n, 3))
+        work = []
         for b in bodies:
+            cps = None if b.is_soft else p.getContactPoints(self.hand, b.body_id, physicsClientId=self.cid)
+            st = self._stick.get(b.body_id)
+            if b.is_soft or cps or (st is not None and st.active.any()):
+                work.append((b, cps))
+        if not work:
+            return out
+        P, Fr = self.taxel_world()
+        for b, cps in work:
             if b.is_soft:
                 fn, fvec_t, anchor_pts = self._soft_normal(b, P, Fr)
             else:
-                fn, fvec_t = self._rigid_normal(b, P, Fr)
+                fn, fvec_t = self._rigid_normal(b, P, Fr, cps)
                 anchor_pts = None
             out += self._shear_and_pack(b, P, Fr, fn, fvec_t, anchor_pts)
         return out
 
-    def _rigid_normal(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _rigid_normal(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray, cps=None) -> tuple[np.ndarray, np.ndarray]:
         """Per-taxel normal load (368,) N and distributed engine tangential force (368, 3) world N."""
         fn = np.zeros(self.n)
         ft = np.zeros((self.n, 3))
-        cps = p.getContactPoints(self.hand, b.body_id, physicsClientId=self.cid)
+        if cps is None:
+            cps = p.getContactPoints(self.hand, b.body_id, physicsClientId=self.cid)
         if not cps:
             return fn, ft
         arr = np.array([(cp[3], *cp[5], *cp[7], cp[9], cp[10], *cp[11], cp[12], *cp[13]) for cp in cps])
         link, pa, nb = arr[:, 0].astype(int), arr[:, 1:4], arr[:, 4:7]
         force = arr[:, 7:8] * nb + arr[:, 8:9] * arr[:, 9:12] + arr[:, 12:13] * arr[:, 13:16]  # on the hand
         prm = self.params
-        for l in np.unique(link):
-            idx = self.link_taxels.get(int(l))
-            if idx is None:
-                continue
+        touched = [int(l) for l in np.unique(link) if int(l) in self.link_taxels]
+        if not touched:
+            return fn, ft
+        # signed distances of every touched link's taxels to the body in one vectorised call
+        idx_all = np.concatenate([self.link_taxels[l] for l in touched])
+        gaps_all = self._sdf(b.body_id, P[idx_all])
+        offsets = np.cumsum([0] + [len(self.link_taxels[l]) for l in touched])
+        for k, l in enumerate(touched):
+            idx = self.link_taxels[l]
             sel = link == l
             Fl = force[sel].sum(axis=0)
             Fn = float(arr[sel, 7].sum())
@@ -284,7 +302,7 @@ class ContactField:
                 continue
             n_c = -nb[sel].mean(axis=0)  # outward from the hand into the object
             n_c /= max(np.linalg.norm(n_c), 1e-12)
-            gaps = self._sdf(b.body_id, P[idx])
+            gaps = None if gaps_all is None else gaps_all[offsets[k]:offsets[k + 1]]
             if gaps is None:  # paraboloid around the nearest contact point
                 rel = P[idx, None, :] - pa[sel][None, :, :]
                 along = rel @ n_c
@@ -298,7 +316,7 @@ class ContactField:
                 continue
             loads = np.zeros(len(idx))
             loads[near] = winkler_loads(gaps[near], max(Fn, 0.0), prm.skin_stiffness_N_per_m)
-            loads = self.spread[int(l)] @ loads
+            loads = self.spread[l] @ loads
             fn[idx] += loads
             if prm.engine_shear and Fn > 0:
                 w = loads / loads.sum() if loads.sum() > 0 else loads
@@ -351,32 +369,39 @@ class ContactField:
         return fn, ft, nearest
 
     def _shear_and_pack(self, b: BodyRef, P, Fr, fn, ft, nearest) -> np.ndarray:
+        """Stick-slip shear on the taxels that touch (or held an anchor); packs (368, 3) x, y, z."""
         prm = self.params
         st = self._stick.setdefault(b.body_id, _Stick(self.n))
-        touch = fn > prm.min_normal_N
-        new = touch & ~st.active
+        touch_all = fn > prm.min_normal_N
+        sub = np.flatnonzero(touch_all | st.active)
+        out = np.zeros((self.n, 3))
+        out[:, 2] = fn
+        if len(sub) == 0:
+            st.active = touch_all
+            return out
+        touch = touch_all[sub]
+        new = touch & ~st.active[sub]
+        Ps, Frs, fts = P[sub], Fr[sub], ft[sub]
+        node, anchor = st.node[sub], st.anchor[sub]
         if b.is_soft:
             nodes = self._nodes(b.body_id)
-            ok = new & (nearest >= 0)
-            st.node[ok] = nearest[ok]
-            st.anchor[ok] = 0.0  # anchor = node position at first contact, relative to the taxel
-            st.anchor[ok] = nodes[st.node[ok]] - P[ok]
-            new = ok
-            anchor_w = nodes[st.node] - st.anchor  # material point that was under the taxel
+            near = nearest[sub]
+            ok = new & (near >= 0)
+            node[ok] = near[ok]
+            anchor[ok] = nodes[node[ok]] - Ps[ok]  # node position at first contact, relative to the taxel
+            anchor_w = nodes[node] - anchor  # material point that was under the taxel
         else:
             bp, R = self._body_pose(b.body_id)
-            st.anchor[new] = (P[new] - bp) @ R
-            anchor_w = st.anchor @ R.T + bp
-        st.active = touch
-        normals = Fr[:, :, 2]
-        d = anchor_w - P
+            anchor[new] = (Ps[new] - bp) @ R
+            anchor_w = anchor @ R.T + bp
+        normals = Frs[:, :, 2]
+        d = anchor_w - Ps
         d -= (d * normals).sum(1, keepdims=True) * normals
         d[~touch] = 0.0
         spring = prm.shear_stiffness_N_per_m * d
-        et = ft - (ft * normals).sum(1, keepdims=True) * normals
+        et = fts - (fts * normals).sum(1, keepdims=True) * normals
         total = spring + et
-        mu = b.friction * self.taxel_friction
-        lim = mu * fn
+        lim = b.friction * self.taxel_friction[sub] * fn[sub]
         mag = np.linalg.norm(total, axis=1)
         slip = touch & (mag > lim)
         scale = np.where(slip, lim / np.maximum(mag, 1e-15), 1.0)
@@ -384,12 +409,12 @@ class ContactField:
         # re-anchor slipping taxels so the spring carries exactly what is left inside the cone
         sp_new = (total - et)[slip] / prm.shear_stiffness_N_per_m
         if b.is_soft:
-            st.anchor[slip] = nodes[st.node[slip]] - (P[slip] + sp_new)
+            anchor[slip] = nodes[node[slip]] - (Ps[slip] + sp_new)
         else:
-            st.anchor[slip] = (P[slip] + sp_new - bp) @ R
+            anchor[slip] = (Ps[slip] + sp_new - bp) @ R
+        st.node[sub], st.anchor[sub] = node, anchor
+        st.active = touch_all
         total[~touch] = 0.0
-        out = np.empty((self.n, 3))
-        out[:, 0] = (total * Fr[:, :, 0]).sum(1)
-        out[:, 1] = (total * Fr[:, :, 1]).sum(1)
-        out[:, 2] = fn
+        out[sub, 0] = (total * Frs[:, :, 0]).sum(1)
+        out[sub, 1] = (total * Frs[:, :, 1]).sum(1)
         return out
