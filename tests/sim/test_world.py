@@ -9,7 +9,7 @@ from twin.sim.config import SceneConfig, WorldConfig
 from twin.sim.determinism import check_determinism
 from twin.sim.motions import close_grasp, press_and_sweep
 from twin.sim.objects import list_objects
-from twin.sim.world import World
+from twin.sim.world import SimulationDiverged, World
 
 OBJECTS = list_objects()
 
@@ -59,16 +59,11 @@ def test_pd_loop_tracks_without_chatter(world: World):
     assert np.all(np.abs(world.last_torque_Nm) <= world.spec.torque_limit_Nm + 1e-12)
 
 
-KNOWN_UNSTABLE = {"long_sponge": "FEM long sponge (30 nodes) explodes ~0.5 s into pressing at yaw 45 deg "
-                                  "(crushed between fingertips and lawn); open issue, see report",
-                  "sponge": "FEM sponge (24 nodes) explodes in 1 of 9 cases (135 deg, seed 2) under pressing; open issue"}
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("obj", [pytest.param(o, marks=pytest.mark.xfail(reason=KNOWN_UNSTABLE[o], strict=False))
-                                 if o in KNOWN_UNSTABLE else o for o in OBJECTS])
+@pytest.mark.parametrize("obj", OBJECTS)
 def test_stability_press_and_sweep(world: World, obj: str):
-    """Every object x {45, 90, 135} deg x 3 seeds, 10 s of pressing and sweeping."""
+    """Every object x {45, 90, 135} deg x 3 seeds, 10 s of pressing and sweeping (World raises
+    SimulationDiverged if a soft body explodes; it must not)."""
     cmds = press_and_sweep(world.spec, 10.0)
     for yaw in (45.0, 90.0, 135.0):
         for seed in (0, 1, 2):
@@ -141,3 +136,40 @@ def test_soft_object_state(world: World):
     assert ps.object_nodes_m.shape == nodes.shape
     assert abs(world.soft_volume_ratio() - 1.0) < 0.05
     assert "mu_Pa" in world.scene_params()
+
+
+def test_soft_substeps_engine_setting(world: World):
+    """Soft scenes sub-step the engine (numSubSteps), rigid scenes do not, also after a soft scene;
+    the public rates stay 240 / 20 Hz."""
+    import pybullet as p
+
+    world.reset(seed=0, scene=SceneConfig(object="sponge"))
+    assert p.getPhysicsEngineParameters(physicsClientId=world.client_id)["numSubSteps"] == world.config.soft_substeps == 2
+    assert world.physics_hz == 240 and world.substeps_per_tick == 12
+    world.reset(seed=0, scene=SceneConfig(object="corrugated_box"))
+    assert p.getPhysicsEngineParameters(physicsClientId=world.client_id)["numSubSteps"] == 0
+
+
+def test_divergence_is_reported():
+    """A soft body beyond the divergence limit raises SimulationDiverged naming object, seed and time."""
+    with World(WorldConfig(divergence_limit_m=0.05)) as w:  # the 0.1 m sponge is "too spread"
+        w.reset(seed=7, scene=SceneConfig(object="sponge"))
+        with pytest.raises(SimulationDiverged) as exc:
+            w.step_control()
+        e = exc.value
+        assert e.object_name == "sponge" and e.seed == 7 and e.time_s == pytest.approx(0.05)
+        assert "sponge" in str(e) and "seed 7" in str(e) and "0.05" in str(e)
+        w.reset(seed=7, scene=SceneConfig(object="corrugated_box"))
+        w.step_control()  # rigid objects are not checked
+
+
+def test_single_engine_step_reproduces_the_old_blow_up():
+    """Without sub-stepping (the old setting) the long sponge explodes on its first press; the World
+    reports it as SimulationDiverged instead of running on with nodes at 1e6 m."""
+    with World(WorldConfig(soft_substeps=1)) as w:
+        cmds = press_and_sweep(w.spec, 2.0)
+        w.reset(seed=0, scene=SceneConfig(object="long_sponge", yaw_deg=45.0))
+        with pytest.raises(SimulationDiverged, match="long_sponge"):
+            for q in cmds:
+                w.set_leader_targets(q)
+                w.step_control()

@@ -114,6 +114,7 @@ def _latest_sim_trial() -> Path | None:
 
 
 TRAINED_OBJECTS = ("corrugated_box", "pet_bottle_bag", "stuffed_apple", "sponge")
+SHORT_OBJECT_YAW_DEG = 90.0  # short objects are trained and tested at one pose (as in twin collect --paper)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -131,7 +132,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     tasks = []
     for obj in objects:
         spec = load_object_spec(obj)
-        orients = args.orientations if spec.long else [float(spec.default_yaw_deg)]
+        orients = args.orientations if spec.long else [SHORT_OBJECT_YAW_DEG]
         for o in orients:
             for s in range(args.seeds):
                 tasks.append(TrialTask(object=obj, orientation_deg=float(o), seed=s, controller=args.controller,

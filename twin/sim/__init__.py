@@ -9,11 +9,11 @@ from twin.sim.config import ORIENTATIONS_DEG, RandomizationConfig, SceneConfig, 
 from twin.sim.objects import ObjectSpec, ObjectSpecError, list_objects, load_object_spec
 
 __all__ = ["ORIENTATIONS_DEG", "RandomizationConfig", "SceneConfig", "WorldConfig", "ObjectSpec", "ObjectSpecError",
-           "list_objects", "load_object_spec", "World", "ObjectBody", "check_determinism", "DeterminismReport"]
+           "list_objects", "load_object_spec", "World", "ObjectBody", "SimulationDiverged", "check_determinism", "DeterminismReport"]
 
 
 def __getattr__(name):  # lazy: importing twin.sim must not start pybullet
-    if name in ("World", "ObjectBody"):
+    if name in ("World", "ObjectBody", "SimulationDiverged"):
         from twin.sim import world
 
         return getattr(world, name)

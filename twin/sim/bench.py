@@ -45,7 +45,8 @@ def bench(quick: bool = False) -> dict:
         for label, obj in (("rigid", "corrugated_box"), ("soft", "sponge")):
             for k, v in _measure(w, SceneConfig(object=obj), ticks).items():
                 out[f"{label}_{k}"] = v
+        out["physics_hz"], out["control_hz"] = w.physics_hz, w.control_hz
+        out["soft_engine_substeps"] = w.config.soft_substeps  # numSubSteps per physics step, soft scenes only
     out["soft_vs_rigid_tick_ratio"] = round(out["soft_ms_per_tick"] / out["rigid_ms_per_tick"], 2)
     out["ticks"] = ticks
-    out["physics_hz"], out["control_hz"] = 240.0, 20.0
     return out

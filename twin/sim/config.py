@@ -33,6 +33,10 @@ class WorldConfig:
     retract_speed_m_s: float = 0.30
     retract_force_N: float = 500.0
     solver_iterations: int = 50
+    soft_substeps: int = 2                 # engine sub-steps per physics step when the object is FEM (numSubSteps);
+                                           # the PD torque is held over them (still a 240 Hz law). 1 = off
+    divergence_limit_m: float = 1.0        # soft nodes: non-finite, |x|, |y| or z above this, or a bounding-box
+                                           # side above this = diverged (World raises SimulationDiverged)
 
     def validate(self) -> None:
         if not self.physics_hz > 0 or not self.control_hz > 0:
@@ -42,6 +46,10 @@ class WorldConfig:
             raise ValueError(f"physics_hz/control_hz must be an integer, got {ratio}")
         if self.armature_kgm2 < 0:
             raise ValueError("armature_kgm2 must be >= 0")
+        if int(self.soft_substeps) != self.soft_substeps or self.soft_substeps < 1:
+            raise ValueError(f"soft_substeps must be an integer >= 1, got {self.soft_substeps}")
+        if not self.divergence_limit_m > 0:
+            raise ValueError(f"divergence_limit_m must be > 0, got {self.divergence_limit_m}")
 
 
 @dataclass

@@ -7,6 +7,11 @@ Deviation (measured, see docs in twin/sim/README.md): with the URDF link inertia
 explicit kd term is unstable at 240 Hz (kd/1200 · dt / I ≫ 2: the fingers chatter with 0.2-0.5 rad
 amplitude). Each finger link gets ``armature_kgm2`` (default 3e-3 kg m², a stand-in for the geared
 motor's reflected rotor inertia) added to its inertia diagonal; the loop is then well damped.
+
+Soft (FEM) objects: the engine sub-steps each physics step ``WorldConfig.soft_substeps`` times
+(``numSubSteps``; the PD torque is held over the sub-steps, so the law still runs at ``physics_hz``).
+At one engine step per 1/240 s the sponges blew up when pressed against the lawn. A soft body
+that diverges anyway raises :class:`SimulationDiverged` at the end of the control tick.
 """
 from __future__ import annotations
 
@@ -27,6 +32,16 @@ from twin.sim.objects import ObjectSpec, load_object_spec
 from twin.sim.softmesh import tet_volume, write_vtk
 
 PALM_PAD_LOCAL = np.array([0.018, 0.0, -0.0365])  # palm pad surface centre, palm frame (m)
+
+
+class SimulationDiverged(RuntimeError):
+    """The soft object's FEM nodes became non-finite or left the workspace (the body exploded).
+
+    Attributes: ``object_name``, ``seed``, ``time_s`` (sim time of the check), ``detail``."""
+
+    def __init__(self, object_name: str, seed: int, time_s: float, detail: str) -> None:
+        self.object_name, self.seed, self.time_s, self.detail = object_name, seed, time_s, detail
+        super().__init__(f"soft object {object_name!r} diverged (seed {seed}, t = {time_s:.4f} s): {detail}")
 
 
 def start_pose(spec: HandSpec) -> np.ndarray:
@@ -97,6 +112,9 @@ class World:
         p.setTimeStep(self.dt, physicsClientId=cid)
         p.setPhysicsEngineParameter(numSolverIterations=self.config.solver_iterations, deterministicOverlappingPairs=1,
                                     physicsClientId=cid)
+        # numSubSteps survives resetSimulation: set it on every reset (0 = one engine step per step)
+        n_sub = int(self.config.soft_substeps) if obj.soft and self.config.soft_substeps > 1 else 0
+        p.setPhysicsEngineParameter(numSubSteps=n_sub, physicsClientId=cid)
         if obj.soft:
             p.setPhysicsEngineParameter(sparseSdfVoxelSize=0.25, physicsClientId=cid)
         self._build_table(params["lawn_friction"])
@@ -111,6 +129,7 @@ class World:
         self._q_prev = self.start_pose_rad.copy()
         self._dq_prev = np.zeros(16)
         self.last_torque_Nm = np.zeros(16)
+        self._n_steps = 0
 
     def _randomize(self, obj: ObjectSpec, scene: SceneConfig, rng: np.random.Generator):
         r = scene.randomization
@@ -281,11 +300,36 @@ class World:
                                     physicsClientId=self.client_id)
         p.stepSimulation(physicsClientId=self.client_id)
         self.time_s += self.dt
+        self._n_steps += 1
+        if self._n_steps % self.substeps_per_tick == 0:
+            self.check_divergence()
 
     def step_control(self) -> None:
-        """One control tick = ``substeps_per_tick`` physics steps (12 at 240/20 Hz)."""
+        """One control tick = ``substeps_per_tick`` physics steps (12 at 240/20 Hz).
+
+        Raises :class:`SimulationDiverged` if the soft object exploded (checked once per tick)."""
         for _ in range(self.substeps_per_tick):
             self.step_physics()
+
+    def check_divergence(self) -> None:
+        """Raise :class:`SimulationDiverged` if the soft object's nodes are non-finite, beyond
+        ``divergence_limit_m`` in |x|, |y| or z, or spread over a box side > ``divergence_limit_m``.
+        Rigid objects: no check (no-op)."""
+        if self.object is None or not self.object.is_soft:
+            return
+        nodes, lim = self.soft_nodes(), self.config.divergence_limit_m
+        detail = ""
+        if not np.isfinite(nodes).all():
+            detail = "non-finite node coordinates"
+        else:
+            far = max(np.abs(nodes[:, :2]).max(), nodes[:, 2].max())
+            spread = float((nodes.max(axis=0) - nodes.min(axis=0)).max())
+            if far > lim:
+                detail = f"a node is {far:.3g} m from the workspace centre (limit {lim} m)"
+            elif spread > lim:
+                detail = f"nodes spread over {spread:.3g} m (limit {lim} m)"
+        if detail:
+            raise SimulationDiverged(self.object.spec.name, self.seed, self.time_s, detail)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """(q (16,) rad, dq (16,) rad/s) in spec order."""
