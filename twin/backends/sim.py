@@ -125,10 +125,17 @@ class SimBackend(HandBackend):
         self.world.retract_table()
 
     def palm_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Palm (hand base) position (3,) m and quaternion (4,) xyzw in the world."""
+        """``palm_link`` frame position (3,) m and quaternion (4,) xyzw in the world.
+
+        PyBullet's base pose is the base's inertial (COM) frame; the URDF link frame is recovered with
+        the inverse of the inertial offset."""
         import pybullet as pb
 
-        pos, quat = pb.getBasePositionAndOrientation(self.world.hand_id, physicsClientId=self.world.client_id)
+        cid = self.world.client_id
+        pos, quat = pb.getBasePositionAndOrientation(self.world.hand_id, physicsClientId=cid)
+        local_pos, local_orn = pb.getDynamicsInfo(self.world.hand_id, -1, physicsClientId=cid)[3:5]
+        inv_pos, inv_orn = pb.invertTransform(local_pos, local_orn)
+        pos, quat = pb.multiplyTransforms(pos, quat, inv_pos, inv_orn)
         return np.asarray(pos), np.asarray(quat)
 
     def table_rest_pos(self) -> np.ndarray:

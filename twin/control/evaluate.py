@@ -27,6 +27,7 @@ class SuccessCriteria:
     retract_settle_s: float = 1.0  # time for the table to move away before the hold clock starts
     max_drop_m: float = 0.04  # object centre may sink this much relative to the palm while held
     max_palm_distance_m: float = 0.15  # and must stay this close to the palm origin
+    min_table_travel_m: float = 0.10  # the table must really have left (not blocked by the object/hand)
 
     def validate(self) -> None:
         if not 0 < self.max_axis_error_deg <= 90:
@@ -46,14 +47,25 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def axis_error_deg(object_quat: np.ndarray, palm_quat: np.ndarray, object_axis=(1.0, 0.0, 0.0),
-                   palm_axis=(0.0, 1.0, 0.0)) -> float:
+                   palm_axis=(0.0, 1.0, 0.0), palm_normal=None) -> float:
     """Angle (deg, 0..90) between the object's long axis and the palm's horizontal axis.
 
     Both axes are given in their own frames (object: long axis; palm: across the palm, y), mapped
-    to the world and compared as undirected lines (an axis flipped by 180° is aligned).
+    to the world and compared as undirected lines (an axis flipped by 180° is aligned). With
+    ``palm_normal`` (palm frame; the palm surface normal is palm +x) the object axis is first
+    projected onto the palm plane, so the angle is the in-plane yaw error of twin/sim/README.md
+    (|yaw - 90°|), not polluted by the object's tilt; an axis (nearly) along the normal is 90°.
     """
+    Rp = quat_to_matrix(palm_quat)
     a = quat_to_matrix(object_quat) @ np.asarray(object_axis, dtype=np.float64)
-    b = quat_to_matrix(palm_quat) @ np.asarray(palm_axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    b = Rp @ np.asarray(palm_axis, dtype=np.float64)
+    if palm_normal is not None:
+        n = Rp @ np.asarray(palm_normal, dtype=np.float64)
+        n = n / np.linalg.norm(n)
+        a = a - np.dot(a, n) * n
+        if np.linalg.norm(a) < 0.5:  # more than 60° out of the palm plane: no meaningful in-plane yaw
+            return 90.0
     c = abs(float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
     return math.degrees(math.acos(min(1.0, c)))
 
@@ -70,15 +82,20 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
     if obs.privileged is None:
         raise ValueError("evaluate_sim_grasp needs privileged sim state")
     palm_pos, palm_quat = backend.palm_pose()
-    err = axis_error_deg(obs.privileged.object_pose[3:], palm_quat, object_axis)
+    # object frame x = the long axis (objects/*.toml); palm +y = the palm's horizontal axis; the angle
+    # is measured in the palm plane (normal = palm +x), like the scene's yaw convention
+    err = axis_error_deg(obs.privileged.object_pose[3:], palm_quat, object_axis, (0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
     aligned = (err <= c.max_axis_error_deg) if long_object else True
-    rel0 = _palm_frame(obs.privileged.object_pose[:3], palm_pos, palm_quat)
+    p0 = np.asarray(obs.privileged.object_pose[:3], dtype=np.float64)
+    rel0 = _palm_frame(p0, palm_pos, palm_quat)
+    # an object that is not at the hand when the evaluation starts (fell with an early table, pushed
+    # away) is not held, whatever it does afterwards
+    held = bool(np.isfinite(p0).all() and np.linalg.norm(p0 - palm_pos) <= c.max_palm_distance_m)
     backend.retract_table()
     n = int(round((c.retract_settle_s + c.hold_s) * backend.control_hz))
-    held = True
     worst_drop = 0.0
-    worst_dist = 0.0
-    for k in range(n):
+    worst_dist = float(np.linalg.norm(p0 - palm_pos)) if np.isfinite(p0).all() else float("inf")
+    for k in range(n if held else 0):
         obs = backend.step()
         p = obs.privileged.object_pose[:3]
         rel = _palm_frame(p, palm_pos, palm_quat)
@@ -89,6 +106,8 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
             held = False
             break
     table_moved = float(np.linalg.norm(obs.privileged.table_pos_m - backend.table_rest_pos()))
+    if held and table_moved < c.min_table_travel_m:
+        held = False  # the table never got away: the object was still standing on it
     return {
         "success": bool(aligned and held), "aligned": bool(aligned), "held": bool(held),
         "axis_error_deg": round(err, 2), "long_object": bool(long_object), "object_shift_m": round(worst_drop, 4),

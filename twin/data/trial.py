@@ -61,7 +61,7 @@ class ContactLog:
     link: np.ndarray  # (M,) int16 index into link_names
     position_m: np.ndarray  # (M, 3) float32
     normal: np.ndarray  # (M, 3) float32, object -> hand
-    normal_force_N: np.ndarray  # (M,) float32
+    normal_force_N: np.ndarray  # (M,) float32; NaN where the engine reports no force (soft bodies)
     link_names: tuple[str, ...] = ()
 
     @classmethod
@@ -143,7 +143,9 @@ class Trial:
                 _check(source, "sim/contacts/tick", c.tick, (M,), kind="i")
                 _check(source, "sim/contacts/position_m", c.position_m, (M, 3))
                 _check(source, "sim/contacts/normal", c.normal, (M, 3))
-                _check(source, "sim/contacts/normal_force_N", c.normal_force_N, (M,))
+                # NaN = no engine force (rigid-soft contacts report none; see twin.sim.world.contacts)
+                _check(source, "sim/contacts/normal_force_N", np.nan_to_num(np.asarray(c.normal_force_N, float),
+                                                                            nan=0.0), (M,))
                 tick = np.asarray(c.tick)
                 if M and (tick.min() < 0 or tick.max() >= T):
                     raise TrialError(f"{source}: field 'sim/contacts/tick': values must lie in [0, {T}), "

@@ -1,0 +1,82 @@
+"""Scripted demonstrator (twin.control.demo) and the sim success evaluator, end to end in the sim."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from twin.config import load_config, save_config
+from twin.control.demo import DemoConfig, ScriptedDemonstrator, object_yaw_deg
+from twin.control.evaluate import axis_error_deg
+from twin.control.tasks import run_sim_trial
+
+
+def test_config_round_trip_and_validation(tmp_path):
+    cfg = DemoConfig(drag_pulls=3, soft_lead_scale=0.5)
+    save_config(cfg, tmp_path / "demo.toml")
+    assert load_config(DemoConfig, tmp_path / "demo.toml") == cfg
+    with pytest.raises(ValueError):
+        DemoConfig(soft_lead_scale=0.0).validate()
+
+
+def test_object_yaw_and_in_plane_axis_error():
+    q90 = np.array([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # yaw 90° about +z
+    assert object_yaw_deg(q90) == pytest.approx(90.0)
+    # palm-down mount (palm x -> world -z, palm y -> world y): a yawed-90° object is aligned, and
+    # tilting it 20° about the palm axis direction does not count as misalignment in the palm plane
+    palm = np.array([0.0, np.sin(np.pi / 4), 0.0, np.cos(np.pi / 4)])  # rot +90° about y: x -> -z
+    assert axis_error_deg(q90, palm, palm_normal=(1, 0, 0)) == pytest.approx(0.0, abs=1e-6)
+    from scipy.spatial.transform import Rotation
+
+    tilted = (Rotation.from_euler("x", 20, degrees=True) * Rotation.from_quat(q90)).as_quat()
+    assert axis_error_deg(tilted, palm, palm_normal=(1, 0, 0)) == pytest.approx(0.0, abs=1e-6)
+    assert axis_error_deg(tilted, palm) == pytest.approx(20.0, abs=1e-6)  # 3D angle (old behaviour)
+    q60 = np.array([0, 0, np.sin(np.pi / 6), np.cos(np.pi / 6)])
+    assert axis_error_deg(q60, palm, palm_normal=(1, 0, 0)) == pytest.approx(30.0, abs=1e-6)
+
+
+def test_demonstrator_is_deterministic_for_the_same_observations(hand):
+    from twin.backends.sim import SimBackend
+    from twin.control.tasks import build_scene
+
+    with SimBackend() as b:
+        obs = b.reset(seed=1, scene=build_scene("corrugated_box", 45.0, 1))
+        ctrl = ScriptedDemonstrator(b.spec)
+        ctrl.reset({})
+        seen, cmds = [], []
+        for _ in range(120):
+            cmd = ctrl.act(obs)
+            seen.append(obs)
+            cmds.append(cmd)
+            b.command(cmd)
+            obs = b.step()
+    again = ScriptedDemonstrator(b.spec)
+    again.reset({})
+    cmds2 = [again.act(o) for o in seen]
+    np.testing.assert_array_equal(np.stack(cmds), np.stack(cmds2))
+    assert np.isfinite(np.stack(cmds)).all()
+
+
+@pytest.mark.slow
+def test_box_at_90_succeeds():
+    s = run_sim_trial("corrugated_box", 90.0, 0, "demo").meta.success
+    assert s["success"], s
+
+
+@pytest.mark.slow
+def test_early_table_retract_fails():
+    s = run_sim_trial("corrugated_box", 90.0, 0, "demo", early_table_retract_tick=60).meta.success
+    assert not s["held"] and not s["success"], s
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="demonstrator does not yet square a 45° box before the grasp (see report)", strict=False)
+def test_box_at_45_succeeds():
+    s = run_sim_trial("corrugated_box", 45.0, 0, "demo").meta.success
+    assert s["success"], s
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="soft objects are not yet held by the scripted grasp (see report)", strict=False)
+def test_soft_bag_succeeds():
+    s = run_sim_trial("pet_bottle_bag", 90.0, 0, "demo").meta.success
+    assert s["success"], s
