@@ -17,43 +17,12 @@ import numpy as np
 import pytest
 
 from twin.backends.allegro_can import AllegroCAN, HardwareFault
+from _peers import BusRecorder, wait_until
 from twin.backends.emulators import AllegroEmulator
 
 COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (facts)
 
 
-class BusRecorder:
-    """Records every frame on a virtual channel: list of can.Message (timestamps = time.time())."""
-
-    def __init__(self, channel: str):
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.msgs: list[can.Message] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            m = self.bus.recv(timeout=0.01)
-            if m is not None:
-                self.msgs.append(m)
-
-    def close(self):
-        self._stop.set()
-        self._t.join(2)
-        self.bus.shutdown()
-
-    def by_msg_id(self, msg_id: int):
-        return [m for m in list(self.msgs) if (m.arbitration_id >> 2) == msg_id]
-
-
-def wait_until(pred, timeout_s=2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from twin.backends.base import HandBackend, Observation
+from _peers import BusRecorder, wait_until
 from twin.backends.emulators import AllegroEmulator, XelaServerEmulator
 from twin.backends.real import CanConfig, HardwareFault, RealBackend, RealConfig, XelaConfig
 from twin.config import ConfigError, load_config, save_config
@@ -26,39 +27,6 @@ PD_PERIOD = 0.003
 SLACK = 0.1  # scheduling slack on a shared 2-core machine
 
 
-class BusRecorder:
-    def __init__(self, channel: str):
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.msgs: list[can.Message] = []
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            m = self.bus.recv(timeout=0.01)
-            if m is not None:
-                self.msgs.append(m)
-
-    def close(self):
-        self._stop.set()
-        self._t.join(2)
-        self.bus.shutdown()
-
-    def of(self, msg_id):
-        return [m for m in list(self.msgs) if (m.arbitration_id >> 2) == msg_id]
-
-    def torques(self):
-        return [m for m in list(self.msgs) if 0x60 <= (m.arbitration_id >> 2) < 0x64]
-
-
-def wait_until(pred, timeout_s=2.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 class Rig:

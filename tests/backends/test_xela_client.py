@@ -7,17 +7,11 @@ import numpy as np
 import pytest
 
 from twin.backends.emulators import XelaServerEmulator
+from _peers import wait_until
 from twin.backends.xela_ws import XelaClient
 from twin.tactile.xela import parse_frame
 
 
-def wait_until(pred, timeout_s=3.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 @pytest.fixture
