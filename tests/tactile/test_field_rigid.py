@@ -184,3 +184,30 @@ def test_two_bodies_sum(rigid_scene, field, hand):
     np.testing.assert_allclose(both, sep, atol=1e-12)
     assert both[hand.layout.module_indices["10"], 2].sum() == pytest.approx(1.5, rel=0.15)
     assert both[hand.layout.module_indices["12"], 2].sum() == pytest.approx(1.5, rel=0.15)
+
+
+def test_batched_rigid_field_equals_per_link_reference():
+    """The vectorised rigid field (all touched links at once) equals the per-link reference loop."""
+    from twin.backends import make_backend
+    from twin.sim.motions import press_and_sweep
+    from twin.tactile.sensor import world_bodies
+
+    with make_backend("sim") as b:
+        b.reset(seed=1, scene="corrugated_box")
+        f = b.sensor.field
+        cmds = press_and_sweep(b.spec, duration_s=4.0)
+        checked = touched = 0
+        for k, q in enumerate(cmds):
+            b.command(q)
+            b.step()
+            if k % 4:
+                continue
+            P, Fr = f.taxel_world()
+            for br in world_bodies(b.world):
+                a_fn, a_ft = f._rigid_normal(br, P, Fr)
+                r_fn, r_ft = f._rigid_normal_loop(br, P, Fr)
+                np.testing.assert_allclose(a_fn, r_fn, atol=1e-12)
+                np.testing.assert_allclose(a_ft, r_ft, atol=1e-12)
+                checked += 1
+                touched += int(r_fn.sum() > 0)
+        assert checked > 20 and touched > 5

@@ -148,6 +148,27 @@ def winkler_loads(gaps: np.ndarray, force: float, k: float) -> np.ndarray:
     return load * (force / s) if s > 0 else load
 
 
+def _seg_starts(seg: np.ndarray) -> np.ndarray:
+    """Start positions of the runs of equal values in a grouped (sorted) array."""
+    starts = np.ones(len(seg), bool)
+    starts[1:] = seg[1:] != seg[:-1]
+    return np.flatnonzero(starts)
+
+
+def _block_diag(blocks: dict[int, np.ndarray], index: dict[int, np.ndarray], n: int):
+    """(n, n) sparse matrix with ``blocks[l]`` at rows/cols ``index[l]`` (the per-link skin kernels)."""
+    from scipy.sparse import coo_matrix
+
+    rows, cols, vals = [], [], []
+    for l, blk in blocks.items():
+        idx = index[l]
+        r, c = np.nonzero(blk)
+        rows.append(idx[r])
+        cols.append(idx[c])
+        vals.append(blk[r, c])
+    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+
+
 class ContactField:
     """The 3-axis contact field of the 368 taxels on a hand in a raw PyBullet client.
 
@@ -178,6 +199,7 @@ class ContactField:
             g = np.exp(-d2 / (2 * self.params.spread_sigma_m ** 2))
             g[g < 1e-6] = 0.0
             self.spread[l] = g / g.sum(axis=0, keepdims=True)
+        self._spread_matrix = _block_diag(self.spread, self.link_taxels, self.n)
         self._shapes: dict[int, list[_Shape]] = {}
         self._soft_rest: dict[int, _SoftRest] = {}
         self._stick: dict[int, _Stick] = {}
@@ -275,7 +297,98 @@ class ContactField:
         return out
 
     def _rigid_normal(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray, cps=None) -> tuple[np.ndarray, np.ndarray]:
-        """Per-taxel normal load (368,) N and distributed engine tangential force (368, 3) world N."""
+        """Per-taxel normal load (368,) N and distributed engine tangential force (368, 3) world N.
+
+        Vectorised over all touched links at once: per link, the engine's summed normal force is
+        spread over its taxels as on a Winkler bed (depth solved per link segment), then smoothed by
+        the block-diagonal skin kernel (force-conserving).
+        """
+        prm = self.params
+        fn = np.zeros(self.n)
+        ft = np.zeros((self.n, 3))
+        if cps is None:
+            cps = p.getContactPoints(self.hand, b.body_id, physicsClientId=self.cid)
+        if not cps:
+            return fn, ft
+        arr = np.array([(cp[3], *cp[5], *cp[7], cp[9], cp[10], *cp[11], cp[12], *cp[13]) for cp in cps])
+        slot = self._slot_of_link(arr[:, 0].astype(int))
+        keep = slot >= 0
+        if not keep.any():
+            return fn, ft
+        arr, slot = arr[keep], slot[keep]
+        pa, nb, fnc = arr[:, 1:4], arr[:, 4:7], arr[:, 7]
+        force = fnc[:, None] * nb + arr[:, 8:9] * arr[:, 9:12] + arr[:, 12:13] * arr[:, 13:16]  # on the hand
+        uslots, inv = np.unique(slot, return_inverse=True)
+        K = len(uslots)
+        Fl = np.zeros((K, 3))
+        np.add.at(Fl, inv, force)
+        Fn = np.bincount(inv, weights=fnc, minlength=K)
+        n_c = np.zeros((K, 3))
+        np.add.at(n_c, inv, -nb)  # outward from the hand into the object
+        n_c /= np.maximum(np.linalg.norm(n_c, axis=1, keepdims=True), 1e-12)
+        k_of_slot = np.full(len(self.links), -1)
+        k_of_slot[uslots[Fn > 0]] = np.flatnonzero(Fn > 0)
+        seg_all = k_of_slot[self.taxel_slot]
+        idx = np.flatnonzero(seg_all >= 0)
+        if len(idx) == 0:
+            return fn, ft
+        idx = idx[np.argsort(seg_all[idx], kind="stable")]  # taxels grouped by link segment
+        seg = seg_all[idx]
+        gaps = self._sdf(b.body_id, P[idx])
+        if gaps is None:  # paraboloid around the nearest contact point of the same link
+            rel = P[idx, None, :] - pa[None, :, :]
+            along = np.einsum("tck,tk->tc", rel, n_c[seg])
+            lat2 = (rel ** 2).sum(-1) - along ** 2
+            par = -along + lat2 / (2 * prm.fallback_radius_m)
+            par[inv[None, :] != seg[:, None]] = np.inf
+            gaps = par.min(axis=1)
+        facing = np.einsum("tk,tk->t", Fr[idx, :, 2], n_c[seg])
+        gaps = np.where(facing > 0.2, gaps, np.inf)
+        starts = _seg_starts(seg)
+        gmin = np.minimum.reduceat(gaps, starts)
+        with np.errstate(invalid="ignore"):
+            g = gaps - np.repeat(gmin, np.diff(np.append(starts, len(seg))))
+        near = np.isfinite(g) & (g <= prm.contact_range_m)
+        if not near.any():
+            return fn, ft
+        sel, gs, ss = idx[near], g[near], seg[near]
+        order = np.lexsort((gs, ss))
+        sel, gs, ss = sel[order], gs[order], ss[order]
+        st = _seg_starts(ss)
+        lens = np.diff(np.append(st, len(ss)))
+        seg_start = np.repeat(st, lens)
+        csum = np.cumsum(gs)
+        csum_seg = csum - np.concatenate(([0.0], csum))[seg_start]
+        m = np.arange(len(gs)) - seg_start + 1
+        kk = prm.skin_stiffness_N_per_m
+        d0 = (Fn[ss] / kk + csum_seg) / m
+        last = np.append(ss[1:] != ss[:-1], True)
+        nxt = np.where(last, np.inf, np.append(gs[1:], np.inf))
+        ok = (d0 > gs) & (d0 <= nxt)
+        pos = np.arange(len(gs))
+        first_ok = np.minimum.reduceat(np.where(ok, pos, len(gs)), st)
+        ends = np.append(st[1:], len(gs)) - 1
+        choice = np.where(first_ok < len(gs), first_ok, ends)
+        d0_seg = d0[choice]
+        load = kk * np.maximum(0.0, d0_seg[np.repeat(np.arange(len(st)), lens)] - gs)
+        seg_sum = np.add.reduceat(load, st)
+        scale = np.where(seg_sum > 0, Fn[ss[st]] / np.maximum(seg_sum, 1e-300), 0.0)
+        load *= np.repeat(scale, lens)
+        raw = np.zeros(self.n)
+        raw[sel] = load
+        fn = self._spread_matrix @ raw
+        if prm.engine_shear:
+            touched = idx
+            w = fn[touched] / np.maximum(Fn[seg], 1e-300)
+            ft[touched] = w[:, None] * Fl[seg]
+        return fn, ft
+
+    def _slot_of_link(self, links: np.ndarray) -> np.ndarray:
+        """Sensored-link slot of each pybullet link index (-1 for links without taxels)."""
+        return np.array([self._slot.get(int(l), -1) for l in links], dtype=int)
+
+    def _rigid_normal_loop(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray, cps=None) -> tuple[np.ndarray, np.ndarray]:
+        """Reference (per-link loop) of :meth:`_rigid_normal`; kept for the equivalence test."""
         fn = np.zeros(self.n)
         ft = np.zeros((self.n, 3))
         if cps is None:
