@@ -15,7 +15,10 @@ that diverges anyway raises :class:`SimulationDiverged` at the end of the contro
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import NamedTuple
@@ -42,6 +45,26 @@ class SimulationDiverged(RuntimeError):
     def __init__(self, object_name: str, seed: int, time_s: float, detail: str) -> None:
         self.object_name, self.seed, self.time_s, self.detail = object_name, seed, time_s, detail
         super().__init__(f"soft object {object_name!r} diverged (seed {seed}, t = {time_s:.4f} s): {detail}")
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """Silence output written by C code to file descriptor 1 (PyBullet's loaders print statistics)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (captured): nothing to silence
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
 
 
 def start_pose(spec: HandSpec) -> np.ndarray:
@@ -209,7 +232,8 @@ class World:
         quat = p.getQuaternionFromEuler([0, 0, math.radians(params["yaw_deg"])])
         if obj.soft:
             sp = obj.soft_params
-            bid = p.loadSoftBody(str(self._vtk_path(obj)), basePosition=pos, baseOrientation=quat, scale=1.0,
+            with _quiet_c_stdout():  # loadSoftBody prints mesh statistics from C
+                bid = p.loadSoftBody(str(self._vtk_path(obj)), basePosition=pos, baseOrientation=quat, scale=1.0,
                                  mass=obj.mass_kg, useNeoHookean=1, NeoHookeanMu=sp.mu_Pa, NeoHookeanLambda=sp.lambda_Pa,
                                  NeoHookeanDamping=sp.damping, collisionMargin=sp.collision_margin_m,
                                  useSelfCollision=0, useFaceContact=int(sp.use_face_contact),
