@@ -11,6 +11,7 @@ import sys
 
 VERB_MODULES = [
     "twin.hand.cli",      # info
+    "twin.tactile.cli",   # calibrate
     "twin.control.cli",   # run, eval
     "twin.data.cli",      # collect, export
     "twin.render.cli",    # render

@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--video", type=Path, default=None, help="also render the trial to this MP4")
     p.add_argument("--no-eval", action="store_true", help="skip the success evaluation (sim)")
     p.add_argument("--gui", action="store_true", help="PyBullet GUI (sim)")
+    p.add_argument("--transducer", type=Path, default=None,
+                   help="transducer TOML (sim; default calibration/uskin_default.toml, or one from twin calibrate)")
     p.set_defaults(func=cmd_run)
 
     e = sub.add_parser("eval", help="success tables (object × orientation, k/n and %%) for a controller")
@@ -73,7 +75,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         obj = args.object or SceneConfig().object
         orient = args.orientation if args.orientation is not None else SceneConfig().yaw_deg
-        opts = {"backend": {"gui": bool(args.gui)}, "checkpoint": args.checkpoint, "trial": args.trial,
+        opts = {"backend": {"gui": bool(args.gui), "transducer": str(args.transducer or "")}, "checkpoint": args.checkpoint, "trial": args.trial,
                 "closed_loop_ratio": args.closed_loop_ratio}
         trial = run_sim_trial(obj, orient, args.seed, args.controller or "demo", ticks=ticks or 630,
                               evaluate=not args.no_eval, options=opts, progress=True)

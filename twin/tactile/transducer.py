@@ -45,6 +45,7 @@ class TransducerParams:
 
     name: str = "uskin_default"
     baseline_file: str = "baseline_XR23AHRCPP.csv"  # in calibration/; (368, 3) rest counts
+    sensitivity_file: str = ""  # optional per-taxel LSB/N CSV (twin calibrate); empty cells keep the default
     sensitivity_x_LSB_per_N: float = 1.0 / 0.000628  # uSPa46 spec, sensitivity H
     sensitivity_y_LSB_per_N: float = 1.0 / 0.000628
     sensitivity_z_LSB_per_N: float = 1.0 / 0.000729
@@ -284,4 +285,31 @@ def load_transducer(path: str | Path | None = None, spec: HandSpec | None = None
     base_path = Path(params.baseline_file)
     if not base_path.is_absolute():
         base_path = path.parent / base_path
-    return Transducer.from_params(params, spec=spec, baseline=load_baseline(base_path), seed=seed)
+    t = Transducer.from_params(params, spec=spec, baseline=load_baseline(base_path), seed=seed)
+    if params.sensitivity_file:
+        sp = Path(params.sensitivity_file)
+        t = t.with_calibration(sensitivity=load_sensitivity(sp if sp.is_absolute() else path.parent / sp))
+        t.reset(seed=seed)
+    return t
+
+
+def load_sensitivity(path: str | Path) -> np.ndarray:
+    """(368, 3) float LSB/N from a ``server_index,x,y,z`` CSV; empty cells are NaN (keep the default)."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read sensitivity: {exc}") from exc
+    if len(rows) != N_TAXELS:
+        raise CalibrationError(f"{path}: expected {N_TAXELS} rows, found {len(rows)}")
+    out = np.full((N_TAXELS, 3), np.nan)
+    for k, r in enumerate(rows, start=1):
+        try:
+            i = int(r["server_index"])
+            out[i] = [float(r[a]) if r[a] not in ("", None) else np.nan for a in "xyz"]
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise CalibrationError(f"{path}: row {k}: bad or missing field ({exc})") from exc
+    if (out[np.isfinite(out)] <= 0).any():
+        raise CalibrationError(f"{path}: sensitivities must be > 0")
+    return out

@@ -1,0 +1,172 @@
+"""Calibrate the simulated taxels against recorded real uSkin data (`twin calibrate`).
+
+Inputs are what a lab already has:
+
+* xela_server frames — one frame per ``.json`` file (as the server sends it) or a JSON-lines
+  recording (one frame per line, e.g. logged from the WebSocket);
+* real trial files (``.h5``, any domain) — their ``tactile_counts``.
+
+From **unloaded** recordings it fits the per-taxel rest baseline (median) and, with ≥ 10 frames,
+the temporal noise per axis; from **loaded** xela frames that carry ``calibrated`` forces (server
+``calibration=on``) it fits a per-taxel, per-axis sensitivity (LSB/N, least squares through the
+baseline). The result is a transducer TOML next to its data files, usable as
+``SimBackendConfig(transducer=...)`` / ``twin run --transducer``.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from twin.config import atomic_write_text, config_to_dict, dumps_toml, load_config
+from twin.tactile.transducer import (
+    DEFAULT_CONFIG,
+    CalibrationError,
+    TransducerParams,
+    fit_baseline,
+    fit_sensitivity,
+    save_baseline,
+)
+from twin.tactile.xela import FrameError, parse_frame
+
+N_TAXELS = 368
+MIN_NOISE_FRAMES = 10
+
+
+@dataclass
+class Recording:
+    """Frames from one or more sources: counts (T, 368, 3) uint16, forces_N (T, 368, 3) or None."""
+
+    counts: np.ndarray
+    forces_N: np.ndarray | None
+    sources: list[str]
+
+
+def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+    text = path.read_text()
+    try:
+        f = parse_frame(text, source=str(path))
+        return [f.counts], [f.forces_N]
+    except FrameError as whole_err:
+        lines = [ln for ln in text.splitlines() if ln.strip()]
+        if len(lines) < 2:
+            raise CalibrationError(str(whole_err)) from whole_err
+        counts, forces = [], []
+        for k, ln in enumerate(lines, start=1):
+            try:
+                f = parse_frame(ln, source=f"{path}:{k}")
+            except FrameError as exc:
+                if '"Welcome"' in ln:
+                    continue
+                raise CalibrationError(str(exc)) from exc
+            counts.append(f.counts)
+            forces.append(f.forces_N)
+        return counts, forces
+
+
+def load_recording(sources: list[str | os.PathLike]) -> Recording:
+    """Read xela JSON frames / JSON-lines recordings / trial files (files, directories or globs)."""
+    from twin.data.trial import read_trial
+
+    paths: list[Path] = []
+    for s in sources:
+        p = Path(s)
+        if p.is_dir():
+            paths += sorted(q for q in p.rglob("*") if q.suffix in (".json", ".jsonl", ".h5"))
+        elif any(ch in str(s) for ch in "*?["):
+            paths += sorted(Path().glob(str(s)))
+        elif p.is_file():
+            paths.append(p)
+        else:
+            raise CalibrationError(f"{s}: no such file, directory or glob match")
+    if not paths:
+        raise CalibrationError(f"no recordings found in {list(map(str, sources))}")
+    counts: list[np.ndarray] = []
+    forces: list[np.ndarray | None] = []
+    for p in paths:
+        if p.suffix == ".h5":
+            tr = read_trial(p, load_sim=False)
+            counts += list(tr.tactile_counts)
+            forces += [None] * tr.n_ticks
+        else:
+            c, f = _frames_from_json(p)
+            counts += c
+            forces += f
+    C = np.stack(counts).astype(np.uint16)
+    F = np.stack(forces) if all(f is not None for f in forces) else None
+    return Recording(C, F, [str(p) for p in paths])
+
+
+@dataclass
+class CalibrationReport:
+    name: str
+    toml_path: Path
+    n_rest_frames: int
+    n_loaded_frames: int
+    baseline_mean: list[float]  # x, y, z counts
+    baseline_sd: list[float]
+    noise_std_LSB: list[float] | None  # fitted per axis (median over taxels), None if too few frames
+    sensitivity_LSB_per_N: list[float] | None  # median fitted per axis
+    sensitivity_fitted_taxels: int
+
+    def to_dict(self) -> dict:
+        d = config_to_dict(self)
+        d["toml_path"] = str(self.toml_path)
+        return d
+
+
+def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLike,
+              loaded: list[str | os.PathLike] | None = None,
+              base: str | os.PathLike | None = None) -> CalibrationReport:
+    """Fit a transducer from real recordings; writes ``<out>/<name>.toml`` and its CSV files (atomic)."""
+    from twin.assets import asset_dir
+
+    if not name or any(c in name for c in "/\\ "):
+        raise CalibrationError(f"calibration name {name!r} must be a plain file stem")
+    out = Path(out_dir)
+    base_path = Path(base) if base else asset_dir("calibration") / DEFAULT_CONFIG
+    params = load_config(TransducerParams, base_path)
+    rec = load_recording(rest)
+    baseline = fit_baseline(rec.counts)
+    noise = None
+    if len(rec.counts) >= MIN_NOISE_FRAMES:
+        sd = rec.counts.astype(float).std(axis=0)  # (368, 3) temporal std per taxel
+        noise = [float(v) for v in np.median(sd, axis=0)]
+        params = replace(params, noise_std_x_LSB=noise[0], noise_std_y_LSB=noise[1], noise_std_z_LSB=noise[2])
+    params = replace(params, name=name, baseline_file=f"{name}_baseline.csv")
+    save_baseline(baseline, out / params.baseline_file,
+                  comment=f"rest baseline fitted by twin calibrate from {len(rec.counts)} frames:\n"
+                          + "\n".join(rec.sources[:20]))
+    sens_med = None
+    n_fit = 0
+    n_loaded = 0
+    if loaded:
+        lrec = load_recording(loaded)
+        n_loaded = len(lrec.counts)
+        if lrec.forces_N is None:
+            raise CalibrationError("loaded recordings must carry 'calibrated' forces (xela_server calibration=on)")
+        sens = fit_sensitivity(lrec.counts, lrec.forces_N, baseline)
+        ok = np.isfinite(sens) & (sens > 0)
+        n_fit = int(ok.all(axis=1).sum())
+        sens = np.where(ok, sens, np.nan)
+        sens_med = [float(np.nanmedian(sens[:, a])) if ok[:, a].any() else None for a in range(3)]
+        params = replace(params, sensitivity_file=f"{name}_sensitivity.csv",
+                         sensitivity_spread_frac=0.0,
+                         **{f"sensitivity_{ax}_LSB_per_N": v for ax, v in zip("xyz", sens_med) if v is not None})
+        lines = ["# per-taxel sensitivity (LSB/N) fitted by twin calibrate; empty = not loaded on that axis",
+                 "server_index,x,y,z"]
+        lines += [f"{i}," + ",".join("" if not np.isfinite(v) else f"{v:.4f}" for v in row)
+                  for i, row in enumerate(sens)]
+        atomic_write_text(out / params.sensitivity_file, "\n".join(lines) + "\n")
+    toml_path = out / f"{name}.toml"
+    header = (f"# Transducer fitted by `twin calibrate` from {len(rec.counts)} rest frames"
+              f"{f' and {n_loaded} loaded frames' if n_loaded else ''}; other fields from {base_path.name}.\n")
+    atomic_write_text(toml_path, header + dumps_toml(config_to_dict(params)))
+    b = baseline
+    rep = CalibrationReport(name, toml_path, len(rec.counts), n_loaded, [float(v) for v in b.mean(0)],
+                            [float(v) for v in b.std(0)], noise, sens_med, n_fit)
+    atomic_write_text(out / f"{name}.report.json", json.dumps(rep.to_dict(), indent=2))
+    return rep

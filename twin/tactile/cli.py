@@ -1,0 +1,42 @@
+"""`twin calibrate`: fit the simulated taxels to recorded real uSkin data."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="fit the transducer (baseline, noise, sensitivity) to real uSkin recordings")
+    p.add_argument("--name", required=True, help="name of the fitted transducer (file stem)")
+    p.add_argument("--rest", nargs="+", required=True,
+                   help="unloaded recordings: xela_server JSON frames, JSON-lines logs or trial files (.h5)")
+    p.add_argument("--loaded", nargs="*", default=None,
+                   help="loaded xela frames with 'calibrated' forces (server calibration=on) to fit sensitivity")
+    p.add_argument("--out", type=Path, default=Path("calibration"), help="output directory")
+    p.add_argument("--base", type=Path, default=None, help="transducer TOML to start from (default: uskin_default)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from twin.tactile.calibrate import calibrate
+    from twin.tactile.transducer import CalibrationError
+
+    try:
+        rep = calibrate(args.name, args.rest, args.out, loaded=args.loaded, base=args.base)
+    except (CalibrationError, FileNotFoundError) as exc:
+        print(f"twin calibrate: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(rep.to_dict(), indent=2))
+        return 0
+    print(f"wrote {rep.toml_path} ({rep.n_rest_frames} rest frames, {rep.n_loaded_frames} loaded frames)")
+    print(f"baseline mean x/y/z {[round(v) for v in rep.baseline_mean]} counts, sd {[round(v) for v in rep.baseline_sd]}")
+    if rep.noise_std_LSB:
+        print(f"noise std x/y/z {[round(v, 2) for v in rep.noise_std_LSB]} LSB")
+    if rep.sensitivity_LSB_per_N:
+        print(f"sensitivity x/y/z {rep.sensitivity_LSB_per_N} LSB/N ({rep.sensitivity_fitted_taxels} taxels fitted)")
+    print(f"use it: twin run --backend sim --transducer {rep.toml_path}")
+    return 0
