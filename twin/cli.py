@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 VERB_MODULES = [
@@ -48,7 +49,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # our own errors name the file/field: one line, no traceback
+        if os.environ.get("TWIN_DEBUG") or not _is_user_error(exc):
+            raise
+        print(f"twin {args.verb}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     return int(rc or 0)
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    """Errors raised by twin about bad input or missing hardware (set TWIN_DEBUG=1 for tracebacks)."""
+    return isinstance(exc, FileNotFoundError) or type(exc).__module__.startswith("twin.")
 
 
 if __name__ == "__main__":
