@@ -169,5 +169,6 @@ def test_generated_files_are_up_to_date(tmp_path, shared, hand):
     from twin.hand.build import build
 
     build(shared, tmp_path)
-    for name in ("allegro_right.urdf", "uskin_layout.csv", "uskin_layout_r2c.csv", "uskin_tokens.toml"):
+    for name in ("allegro_right.urdf", "allegro_right_lift2p5mm.urdf", "allegro_left.urdf", "uskin_layout.csv",
+                 "uskin_layout_r2c.csv", "uskin_layout_left.csv", "uskin_tokens.toml"):
         assert (tmp_path / name).read_text() == (hand.urdf_path.parent / name).read_text(), name

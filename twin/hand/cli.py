@@ -8,8 +8,8 @@ import json
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="print the hand: DOF, limits, taxels per link and module, tokens")
     p.add_argument("--json", action="store_true", help="machine-readable output")
-    p.add_argument("--variant", default="uskin_4mm", choices=["uskin_4mm", "uskin_2p5mm"])
-    p.add_argument("--layout", default="xela_models", choices=["xela_models", "r2c"])
+    p.add_argument("--variant", default="uskin_4mm", choices=["uskin_4mm", "uskin_2p5mm", "uskin_4mm_left"])
+    p.add_argument("--layout", default="xela_models", choices=["xela_models", "r2c", "left"])
     p.set_defaults(func=run)
 
 
@@ -21,7 +21,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(s, indent=2))
         return 0
-    print(f"Allegro Hand v4 (right) + XELA uSkin XR23AHRCPP — variant {s['variant']}")
+    side = "left" if s["variant"].endswith("_left") else "right"
+    print(f"Allegro Hand v4 ({side}) + XELA uSkin — variant {s['variant']}")
     print(f"URDF   {s['urdf']}")
     print(f"layout {s['layout']}")
     print(f"{s['dof']} DOF:")

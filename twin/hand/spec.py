@@ -30,8 +30,9 @@ KP = np.full(N_JOINTS, 4000.0)
 KD = np.array([150, 200, 150, 150] * 3 + [300, 200, 200, 150], dtype=float)
 PD_DIVISOR = 1200.0
 HOME_POSE_DEG = (0, -10, 45, 45, 0, -10, 45, 45, 5, -5, 50, 45, 60, 25, 15, 45)
-LAYOUTS = {"xela_models": "uskin_layout.csv", "r2c": "uskin_layout_r2c.csv"}
-VARIANT_FILES = {"uskin_4mm": "allegro_right.urdf", "uskin_2p5mm": "allegro_right_lift2p5mm.urdf"}
+LAYOUTS = {"xela_models": "uskin_layout.csv", "r2c": "uskin_layout_r2c.csv", "left": "uskin_layout_left.csv"}
+VARIANT_FILES = {"uskin_4mm": "allegro_right.urdf", "uskin_2p5mm": "allegro_right_lift2p5mm.urdf",
+                 "uskin_4mm_left": "allegro_left.urdf"}
 
 
 class HandSpecError(ValueError):
@@ -333,8 +334,9 @@ def load_hand(variant: str = "uskin_4mm", layout: str = "xela_models", urdf_path
               dead_modules: tuple[str, ...] | None = None) -> HandSpec:
     """Load the hand.
 
-    variant: ``uskin_4mm`` (shipped default, finger base +4 mm) or ``uskin_2p5mm`` (ahrcpcpn.urdf).
-    layout: ``xela_models`` (default palm numbering) or ``r2c`` (palm rotated 180°).
+    variant: ``uskin_4mm`` (shipped default, finger base +4 mm), ``uskin_2p5mm`` (ahrcpcpn.urdf) or
+    ``uskin_4mm_left`` (a left hand: the right one mirrored; its layout defaults to ``left``).
+    layout: ``xela_models`` (default palm numbering), ``r2c`` (palm rotated 180°) or ``left``.
     Explicit paths override the packaged files.
     """
     udir = asset_dir("urdf")
@@ -343,6 +345,8 @@ def load_hand(variant: str = "uskin_4mm", layout: str = "xela_models", urdf_path
             raise HandSpecError(f"unknown hand variant {variant!r}; expected one of {sorted(VARIANT_FILES)}")
         urdf_path = udir / VARIANT_FILES[variant]
     if layout_path is None:
+        if variant.endswith("_left") and layout == "xela_models":
+            layout = "left"
         if layout not in LAYOUTS:
             raise HandSpecError(f"unknown taxel layout {layout!r}; expected one of {sorted(LAYOUTS)}")
         layout_path = udir / LAYOUTS[layout]
