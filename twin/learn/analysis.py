@@ -161,3 +161,55 @@ def analyze(checkpoint: str | os.PathLike, trials: list[str | os.PathLike], out_
                                               "trials": [{"name": n, "object": o, "orientation_deg": d}
                                                          for o, d, n in labels]}, indent=1))
     return summary
+
+
+def plot_loss_curves(run_dirs: list[str | os.PathLike], out_png: str | os.PathLike) -> dict[str, dict]:
+    """Training and validation loss (eq. 4–5, per trial) over steps of one or more ``twin train`` runs.
+
+    Reads each run's ``metrics.csv`` (domain ``all``); one panel for the total loss, one per modality.
+    Returns {run name: {"steps": [...], "train": [...], "val_steps": [...], "val": [...]}}.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[str, dict] = {}
+    for d in run_dirs:
+        d = Path(d)
+        path = d / "metrics.csv"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no metrics.csv (not a twin train output directory)")
+        with open(path, newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if r["domain"] == "all"]
+        c: dict[str, list] = {k: [] for k in ("steps", "train", "val_steps", "val")}
+        for mod in ("joint", "leader", "tactile"):
+            c[f"train_{mod}"], c[f"val_{mod}"] = [], []
+        for r in rows:
+            pre = "" if r["split"] == "train" else "val_"
+            c["steps" if not pre else "val_steps"].append(int(r["step"]))
+            c["train" if not pre else "val"].append(float(r["loss"]))
+            for mod in ("joint", "leader", "tactile"):
+                c[("train_" if not pre else "val_") + mod].append(float(r[mod]))
+        curves[d.name] = c
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    for k, (key, title) in enumerate((("", "total"), ("_joint", "joint"), ("_leader", "leader"),
+                                      ("_tactile", "tactile"))):
+        ax = axes[k]
+        for name, c in curves.items():
+            tr = c["train" + key] if key else c["train"]
+            va = c["val" + key] if key else c["val"]
+            line, = ax.plot(c["steps"], tr, lw=1, alpha=0.8, label=f"{name} train")
+            if va:
+                ax.plot(c["val_steps"], va, "o--", color=line.get_color(), ms=3, label=f"{name} val")
+        ax.set_yscale("log")
+        ax.set_title(f"{title} loss (per trial, eq. 4-5)")
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return curves

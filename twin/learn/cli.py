@@ -17,8 +17,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
 
     a = sub.add_parser("analyze", help="attention per finger and PCA of the LSTM state (PNG)")
-    a.add_argument("--checkpoint", required=True, help="a .pt from twin train (model.json, normalizer.json beside it)")
-    a.add_argument("trials", nargs="+", help="trial files, directories or globs")
+    a.add_argument("--checkpoint", default=None, help="a .pt from twin train (model.json, normalizer.json beside it)")
+    a.add_argument("trials", nargs="*", help="trial files, directories or globs")
+    a.add_argument("--curves", nargs="+", default=None, metavar="RUN_DIR",
+                   help="plot training/validation loss curves of these twin train runs (loss_curves.png)")
     a.add_argument("--out", required=True, help="output directory for the figures")
     a.add_argument("--device", default="cpu")
     a.add_argument("--max-attention-plots", type=int, default=12)
@@ -46,8 +48,20 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _analyze(args: argparse.Namespace) -> int:
-    from twin.learn.analysis import analyze
+    from pathlib import Path
 
+    from twin.learn.analysis import analyze, plot_loss_curves
+
+    if args.curves:
+        curves = plot_loss_curves(args.curves, Path(args.out) / "loss_curves.png")
+        print(json.dumps({name: {"last_train": c["train"][-1] if c["train"] else None,
+                                 "last_val": c["val"][-1] if c["val"] else None, "steps": c["steps"][-1:]}
+                          for name, c in curves.items()}, indent=1))
+        if not args.checkpoint:
+            return 0
+    if not args.checkpoint or not args.trials:
+        print("twin analyze: needs --checkpoint and trial files (or --curves RUN_DIR...)", file=sys.stderr)
+        return 2
     try:
         s = analyze(args.checkpoint, args.trials, args.out, device=args.device,
                     max_attention_plots=args.max_attention_plots)
