@@ -69,14 +69,19 @@ def test_early_table_retract_fails():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="demonstrator does not yet square a 45° box before the grasp (see report)", strict=False)
 def test_box_at_45_succeeds():
     s = run_sim_trial("corrugated_box", 45.0, 0, "demo").meta.success
     assert s["success"], s
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="soft objects are not yet held by the scripted grasp (see report)", strict=False)
+def test_soft_sponge_succeeds():
+    s = run_sim_trial("sponge", 90.0, 0, "demo").meta.success
+    assert s["success"], s
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="PET-bottle bag: axis error 25-60° after the grasp, 1/5 in the eval (see report)", strict=False)
 def test_soft_bag_succeeds():
     s = run_sim_trial("pet_bottle_bag", 90.0, 0, "demo").meta.success
     assert s["success"], s

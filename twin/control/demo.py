@@ -86,8 +86,8 @@ class DemoConfig:
     thumb_pre_rad: tuple[float, float, float, float] = (1.0, 0.6, 0.8, 0.8)  # swung in, tip clear of the lawn
     thumb_wall_rad: tuple[float, float, float, float] = (1.25, 0.6, 0.0, 0.7)  # hangs at the wrist: a stop
     grasp_tip_shift_m: tuple[float, float] = (-0.01, 0.02)  # grasp: tips move this (dx, dz) from the drag end
-    grasp_squeeze_rad: tuple[float, float, float] = (0.1, 0.3, 0.3)  # leader overshoot j1..j3 (hard objects)
-    grasp_thumb_squeeze_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    grasp_squeeze_rad: tuple[float, float, float] = (0.3, 0.6, 0.6)  # leader overshoot j1..j3 (hard objects)
+    grasp_thumb_squeeze_rad: tuple[float, float, float, float] = (0.0, 0.3, 0.4, 0.4)  # thumb presses too (box 90°: 2/5 -> 4/5)
     # --- force / speed
     lead_rad: float = 0.35               # max leader-follower lead per joint during pulls (hard)
     soft_lead_scale: float = 0.45        # soft objects: lead and squeeze scaled by this
