@@ -320,11 +320,9 @@ class ContactField:
         force = fnc[:, None] * nb + arr[:, 8:9] * arr[:, 9:12] + arr[:, 12:13] * arr[:, 13:16]  # on the hand
         uslots, inv = np.unique(slot, return_inverse=True)
         K = len(uslots)
-        Fl = np.zeros((K, 3))
-        np.add.at(Fl, inv, force)
+        Fl = np.stack([np.bincount(inv, weights=force[:, a], minlength=K) for a in range(3)], axis=1)
         Fn = np.bincount(inv, weights=fnc, minlength=K)
-        n_c = np.zeros((K, 3))
-        np.add.at(n_c, inv, -nb)  # outward from the hand into the object
+        n_c = -np.stack([np.bincount(inv, weights=nb[:, a], minlength=K) for a in range(3)], axis=1)  # into object
         n_c /= np.maximum(np.linalg.norm(n_c, axis=1, keepdims=True), 1e-12)
         k_of_slot = np.full(len(self.links), -1)
         k_of_slot[uslots[Fn > 0]] = np.flatnonzero(Fn > 0)
