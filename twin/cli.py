@@ -14,7 +14,7 @@ VERB_MODULES = [
     "twin.hand.cli",      # info
     "twin.tactile.cli",   # calibrate
     "twin.control.cli",   # run, eval
-    "twin.data.cli",      # collect, export
+    "twin.data.cli",      # collect, export, import
     "twin.render.cli",    # render
     "twin.learn.cli",     # train, analyze
     "twin.bench",         # bench
