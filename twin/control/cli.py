@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -153,5 +152,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     csv_path, md_path = write_tables(records, args.out, stem=f"success_{args.controller}")
     header, rows = success_table(records)
     print(table_markdown(header, rows))
-    print(f"wrote {csv_path} and {md_path}; {json.dumps(getattr(report, 'summary', lambda: {})())}")
+    print(report.format())
+    print(f"wrote {csv_path} and {md_path}")
     return 0
