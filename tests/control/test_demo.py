@@ -16,6 +16,8 @@ def test_config_round_trip_and_validation(tmp_path):
     assert load_config(DemoConfig, tmp_path / "demo.toml") == cfg
     with pytest.raises(ValueError):
         DemoConfig(soft_lead_scale=0.0).validate()
+    with pytest.raises(ValueError):
+        DemoConfig(soft_grasp_scale=0.0).validate()
 
 
 def test_object_yaw_and_in_plane_axis_error():

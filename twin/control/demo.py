@@ -21,9 +21,10 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
 4. ``grasp``  - all fingers curl under the object and the thumb closes, with a leader overshoot
    that presses the object against the palm; held to the end of the trial.
 
-Soft objects use a smaller leader lead (weaker force: ``soft_lead_scale``) and slower motions
-(``soft_time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
-weak force").
+Soft objects use a smaller leader lead while pulling (weaker force: ``soft_lead_scale``) and slower
+motions (``soft_time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
+weak force"), but the full grasp squeeze (``soft_grasp_scale``): "in all cases, the object is firmly
+grasped by all fingers".
 
 Deterministic: the output is a function of the observation sequence and ``reset(info)`` only.
 Never imports PyBullet.
@@ -92,6 +93,8 @@ class DemoConfig:
     lead_rad: float = 0.35               # max leader-follower lead per joint during pulls (hard)
     soft_lead_scale: float = 0.45        # soft objects: lead and squeeze scaled by this
     soft_time_scale: float = 1.4         # soft objects: pull segment durations scaled by this
+    soft_grasp_scale: float = 1.0        # soft objects: grasp squeeze scaled by this. Paper: weak force for the
+                                         # DRAG, but "firmly grasped by all fingers" (sponge 3/5 -> 4/5 at 1.0 vs 0.45)
     palm_pose_is_inertial: bool = False  # observation palm_pose is the palm's COM frame (see report)
 
     def validate(self) -> None:
@@ -103,6 +106,8 @@ class DemoConfig:
             raise ValueError("max_align_pulls and drag_pulls must be >= 0")
         if not 0 < self.align_tol_deg < 45:
             raise ValueError("align_tol_deg must be in (0, 45)")
+        if not 0 < self.soft_grasp_scale <= 2:
+            raise ValueError("soft_grasp_scale must be in (0, 2]")
         if self.lead_rad <= 0 or not 0 < self.soft_lead_scale <= 1:
             raise ValueError("lead_rad must be > 0 and soft_lead_scale in (0, 1]")
         if self.soft_time_scale < 1:
@@ -196,7 +201,7 @@ class ScriptedDemonstrator:
         lead = seg.lead_rad * (self.config.soft_lead_scale if self.soft else 1.0)
         cmd = q + np.clip(target - q, -lead, lead)
         if seg.squeeze is not None:
-            cmd = target + seg.squeeze * (self.config.soft_lead_scale if self.soft else 1.0)
+            cmd = target + seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
         cmd = self.spec.clip_joints(cmd)
         self._last_cmd = cmd
         self.tick += 1
