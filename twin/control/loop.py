@@ -1,6 +1,7 @@
 """The 20 Hz run loop: identical for every backend, records every tick into a `Trial`."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -130,4 +131,9 @@ def run_episode(backend: HandBackend, controller: Controller, n_ticks: int | Non
         extra={k: v for k, v in info.items() if k not in {"domain", "object", "orientation_deg", "seed",
                                                           "transducer_id", "params"}},
     )
+    cfg = getattr(controller, "config", None)
+    if cfg is not None and dataclasses.is_dataclass(cfg):
+        from twin.config import config_to_dict
+
+        meta.extra["controller_config"] = config_to_dict(cfg)  # e.g. the demonstrator's DemoConfig
     return EpisodeResult(rec.to_trial(meta), obs, overruns)
