@@ -33,7 +33,7 @@ class WorldConfig:
     retract_speed_m_s: float = 0.30
     retract_force_N: float = 500.0
     solver_iterations: int = 50
-    soft_substeps: int = 2                 # engine sub-steps per physics step when the object is FEM (numSubSteps);
+    soft_substeps: int = 3                 # engine sub-steps per physics step when the object is FEM (numSubSteps);
                                            # the PD torque is held over them (still a 240 Hz law). 1 = off
     divergence_limit_m: float = 1.0        # soft nodes: non-finite, |x|, |y| or z above this, or a bounding-box
                                            # side above this = diverged (World raises SimulationDiverged)
