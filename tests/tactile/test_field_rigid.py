@@ -205,9 +205,60 @@ def test_batched_rigid_field_equals_per_link_reference():
             P, Fr = f.taxel_world()
             for br in world_bodies(b.world):
                 a_fn, a_ft = f._rigid_normal(br, P, Fr)
-                r_fn, r_ft = f._rigid_normal_loop(br, P, Fr)
+                r_fn, r_ft = rigid_normal_reference(f, br, P, Fr)
                 np.testing.assert_allclose(a_fn, r_fn, atol=1e-12)
                 np.testing.assert_allclose(a_ft, r_ft, atol=1e-12)
                 checked += 1
                 touched += int(r_fn.sum() > 0)
         assert checked > 20 and touched > 5
+
+
+def rigid_normal_reference(self, b, P, Fr, cps=None):
+    """Per-link reference loop of ContactField._rigid_normal (``self`` is the field)."""
+    fn = np.zeros(self.n)
+    ft = np.zeros((self.n, 3))
+    if cps is None:
+        cps = p.getContactPoints(self.hand, b.body_id, physicsClientId=self.cid)
+    if not cps:
+        return fn, ft
+    arr = np.array([(cp[3], *cp[5], *cp[7], cp[9], cp[10], *cp[11], cp[12], *cp[13]) for cp in cps])
+    link, pa, nb = arr[:, 0].astype(int), arr[:, 1:4], arr[:, 4:7]
+    force = arr[:, 7:8] * nb + arr[:, 8:9] * arr[:, 9:12] + arr[:, 12:13] * arr[:, 13:16]  # on the hand
+    prm = self.params
+    touched = [int(l) for l in np.unique(link) if int(l) in self.link_taxels]
+    if not touched:
+        return fn, ft
+    # signed distances of every touched link's taxels to the body in one vectorised call
+    idx_all = np.concatenate([self.link_taxels[l] for l in touched])
+    gaps_all = self._sdf(b.body_id, P[idx_all])
+    offsets = np.cumsum([0] + [len(self.link_taxels[l]) for l in touched])
+    for k, l in enumerate(touched):
+        idx = self.link_taxels[l]
+        sel = link == l
+        Fl = force[sel].sum(axis=0)
+        Fn = float(arr[sel, 7].sum())
+        if Fn <= 0 and not np.any(Fl):
+            continue
+        n_c = -nb[sel].mean(axis=0)  # outward from the hand into the object
+        n_c /= max(np.linalg.norm(n_c), 1e-12)
+        gaps = None if gaps_all is None else gaps_all[offsets[k]:offsets[k + 1]]
+        if gaps is None:  # paraboloid around the nearest contact point
+            rel = P[idx, None, :] - pa[sel][None, :, :]
+            along = rel @ n_c
+            lat2 = (rel ** 2).sum(-1) - along ** 2
+            gaps = (-along + lat2 / (2 * prm.fallback_radius_m)).min(axis=1)
+        normals = Fr[idx, :, 2]
+        facing = normals @ n_c
+        gaps = np.where(facing > 0.2, gaps, np.inf)
+        near = gaps - gaps.min() <= prm.contact_range_m
+        if not near.any():
+            continue
+        loads = np.zeros(len(idx))
+        loads[near] = winkler_loads(gaps[near], max(Fn, 0.0), prm.skin_stiffness_N_per_m)
+        loads = self.spread[l] @ loads
+        fn[idx] += loads
+        if prm.engine_shear and Fn > 0:
+            w = loads / loads.sum() if loads.sum() > 0 else loads
+            ft[idx] += w[:, None] * Fl[None, :]
+    return fn, ft
+

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from twin.control.evaluate import quat_to_matrix
 from twin.backends.base import Observation
 from twin.hand.kinematics import TIP_LINKS, kinematics
 from twin.hand.spec import FINGER_JOINTS, HandSpec
@@ -144,19 +145,9 @@ def _palm_inertial_offset(urdf: str) -> np.ndarray:
     return np.zeros(3)
 
 
-def quat_matrix(q: np.ndarray) -> np.ndarray:
-    """Quaternion (x, y, z, w) -> (3, 3) rotation."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def object_yaw_deg(object_quat: np.ndarray) -> float:
     """Yaw (deg, [0, 180)) of the object's long axis (object x) about +z from world +x, undirected."""
-    a = quat_matrix(object_quat)[:, 0]
+    a = quat_to_matrix(object_quat)[:, 0]
     return float(math.degrees(math.atan2(a[1], a[0])) % 180.0)
 
 
@@ -212,7 +203,7 @@ class ScriptedDemonstrator:
         pr = obs.privileged
         ex = pr.extra
         pose = np.asarray(ex["palm_pose"], dtype=np.float64)
-        self.R_palm = quat_matrix(pose[3:])
+        self.R_palm = quat_to_matrix(pose[3:])
         self.p_palm = pose[:3] - (self.R_palm @ self._com_offset if self.config.palm_pose_is_inertial else 0.0)
         self.long = bool(ex.get("object_long", False))
         self.soft = bool(ex.get("object_soft", False))
@@ -226,7 +217,7 @@ class ScriptedDemonstrator:
         """(N, 3) points of the object's surface (world m): FEM nodes, or a sampled box/sphere."""
         if self.nodes is not None:
             return self.nodes
-        R = quat_matrix(self.obj_pose[3:])
+        R = quat_to_matrix(self.obj_pose[3:])
         h = self.size / 2
         g = np.linspace(-1, 1, 9)
         if abs(self.size[0] - self.size[1]) < 1e-6 and abs(self.size[1] - self.size[2]) < 1e-6:

@@ -79,27 +79,33 @@ class TransducerParams:
             raise ValueError("field 'spread_frac' must be <= 1")
 
 
-def load_baseline(path: str | Path) -> np.ndarray:
-    """(368, 3) int rest counts from a ``server_index,x,y,z`` CSV (``#`` comments allowed)."""
-    path = Path(path)
+def _read_taxel_csv(path: Path, what: str, parse) -> np.ndarray:
+    """(368, 3) array from a ``server_index,x,y,z`` CSV (``#`` comments); ``parse(cell)`` converts a value."""
     try:
         with open(path, newline="") as fh:
             rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
     except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read baseline: {exc}") from exc
+        raise CalibrationError(f"{path}: cannot read {what}: {exc}") from exc
     if len(rows) != N_TAXELS:
         raise CalibrationError(f"{path}: expected {N_TAXELS} rows, found {len(rows)}")
-    out = np.zeros((N_TAXELS, 3), np.int64)
+    out = np.full((N_TAXELS, 3), np.nan)
     seen = set()
     for k, r in enumerate(rows, start=1):
         try:
             i = int(r["server_index"])
-            out[i] = [int(r["x"]), int(r["y"]), int(r["z"])]
+            out[i] = [parse(r[a]) for a in "xyz"]
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise CalibrationError(f"{path}: row {k}: bad or missing field ({exc})") from exc
         if i in seen:
             raise CalibrationError(f"{path}: row {k}: duplicate server_index {i}")
         seen.add(i)
+    return out
+
+
+def load_baseline(path: str | Path) -> np.ndarray:
+    """(368, 3) int rest counts from a ``server_index,x,y,z`` CSV (``#`` comments allowed)."""
+    path = Path(path)
+    out = _read_taxel_csv(path, "baseline", int).astype(np.int64)
     if out.min() < 0 or out.max() > 0xFFFF:
         raise CalibrationError(f"{path}: counts outside 0..65535")
     return out
@@ -296,20 +302,7 @@ def load_transducer(path: str | Path | None = None, spec: HandSpec | None = None
 def load_sensitivity(path: str | Path) -> np.ndarray:
     """(368, 3) float LSB/N from a ``server_index,x,y,z`` CSV; empty cells are NaN (keep the default)."""
     path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read sensitivity: {exc}") from exc
-    if len(rows) != N_TAXELS:
-        raise CalibrationError(f"{path}: expected {N_TAXELS} rows, found {len(rows)}")
-    out = np.full((N_TAXELS, 3), np.nan)
-    for k, r in enumerate(rows, start=1):
-        try:
-            i = int(r["server_index"])
-            out[i] = [float(r[a]) if r[a] not in ("", None) else np.nan for a in "xyz"]
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise CalibrationError(f"{path}: row {k}: bad or missing field ({exc})") from exc
+    out = _read_taxel_csv(path, "sensitivity", lambda v: float(v) if v not in ("", None) else np.nan)
     if (out[np.isfinite(out)] <= 0).any():
         raise CalibrationError(f"{path}: sensitivities must be > 0")
     return out
