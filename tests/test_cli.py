@@ -12,3 +12,13 @@ def test_info_json():
 def test_help_lists_verbs():
     out = subprocess.run([sys.executable, "-m", "twin", "--help"], capture_output=True, text=True, check=True)
     assert "info" in out.stdout
+
+
+def test_bench_json_is_clean_json():
+    """`twin bench --json` prints one JSON object even when C libraries print to stdout (loadSoftBody)."""
+    out = subprocess.run([sys.executable, "-m", "twin", "bench", "--only", "tactile", "--quick", "--json"],
+                         capture_output=True, text=True, check=True)
+    res = json.loads(out.stdout)
+    t = res["tactile"]
+    assert t["trial_rigid_emulation_ms_per_sample"] > 0 and t["trial_rigid_physics_ms_per_tick"] > 0
+    assert "trial_rigid_ratio_emulation_per_physics_tick" in t

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import time
 
@@ -40,6 +41,28 @@ def _load(target: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.json:
+        return _run(args)
+    # --json: stdout carries only the JSON object; whatever the sections (or C libraries) print goes to stderr
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        results = _collect(args)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+    print(json.dumps(results, indent=2))
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    _collect(args)
+    return 0
+
+
+def _collect(args: argparse.Namespace) -> dict[str, dict]:
     results: dict[str, dict] = {}
     for name in args.only or list(BENCH_SECTIONS):
         fn = _load(BENCH_SECTIONS[name])
@@ -55,6 +78,4 @@ def run(args: argparse.Namespace) -> int:
             print(f"== {name}")
             for k, v in res.items():
                 print(f"  {k:<40} {v}")
-    if args.json:
-        print(json.dumps(results, indent=2))
-    return 0
+    return results
