@@ -122,6 +122,19 @@ def compute_loss(model: TactileModel, t: dict[str, torch.Tensor], k: dict[str, f
     return sequence_loss(out.joint, out.leader, out.tactile, t["joint"], t["leader"], t["tactile"], t["mask"], k)
 
 
+def _accumulate(acc: dict[str, dict[str, float]], seqs, terms) -> None:
+    """Add one batch's per-sequence losses to per-domain (and "all") sums: n_seq, steps, loss, modalities."""
+    for b, seq in enumerate(seqs):
+        for dom in (seq.domain, "all"):
+            a = acc.setdefault(dom, {"n_seq": 0, "loss": 0.0, "steps": 0.0, **{m: 0.0 for m in MODALITIES}})
+            a["n_seq"] += 1
+            a["steps"] += float(terms.n_steps[b])
+            for m in MODALITIES:
+                v = float(terms.per_seq[m][b].detach())
+                a[m] += v
+                a["loss"] += v
+
+
 @torch.no_grad()
 def evaluate(model: TactileModel, seqs: list[TrialSequence], norm: Normalizer, device: torch.device,
              k: dict[str, float], batch_size: int = 16, amp_dtype=None) -> dict[str, dict[str, float]]:
@@ -131,15 +144,7 @@ def evaluate(model: TactileModel, seqs: list[TrialSequence], norm: Normalizer, d
     for i in range(0, len(seqs), batch_size):
         chunk = seqs[i:i + batch_size]
         terms = compute_loss(model, batch_to_device(collate(chunk, norm), device), k, amp_dtype=amp_dtype)
-        for b, s in enumerate(chunk):
-            for dom in (s.domain, "all"):
-                a = acc.setdefault(dom, {"n_seq": 0, "loss": 0.0, "steps": 0.0, **{m: 0.0 for m in MODALITIES}})
-                a["n_seq"] += 1
-                a["steps"] += float(terms.n_steps[b])
-                for m in MODALITIES:
-                    v = float(terms.per_seq[m][b])
-                    a[m] += v
-                    a["loss"] += v
+        _accumulate(acc, chunk, terms)
     model.train()
     return {d: _finish(a) for d, a in acc.items()}
 
@@ -292,15 +297,7 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
         loss = float(terms.total.detach())
         if not math.isfinite(loss):
             raise FloatingPointError(f"twin train: loss is {loss} at step {step} (lr {oc.lr}); stopping")
-        for b, s in enumerate(seqs):
-            for dom in (s.domain, "all"):
-                a = window.setdefault(dom, {"n_seq": 0, "loss": 0.0, "steps": 0.0, **{m: 0.0 for m in MODALITIES}})
-                a["n_seq"] += 1
-                a["steps"] += float(terms.n_steps[b])
-                for m in MODALITIES:
-                    v = float(terms.per_seq[m][b].detach())
-                    a[m] += v
-                    a["loss"] += v
+        _accumulate(window, seqs, terms)
         bar.update(1)
         if oc.log_every and (step % oc.log_every == 0 or step == oc.steps):
             train_hist.append(loss)

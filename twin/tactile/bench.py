@@ -32,6 +32,17 @@ def _time(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
+def _measure(cid: int, tick, warmup: int, n_phys: int, field: ContactField, tr, bodies, n_emu: int) -> dict:
+    """Warm up, then time a physics tick and one emulated sample in the same scene; closes the client."""
+    for _ in range(warmup):
+        tick()
+    phys = _time(tick, n_phys)
+    emu = _time(lambda: tr.forward(field.compute(bodies), 0.0), n_emu)
+    lit = int((field.compute(bodies)[:, 2] > 0).sum())
+    p.disconnect(physicsClientId=cid)
+    return {"physics_ms_per_tick": phys * 1e3, "emulation_ms_per_sample": emu * 1e3, "taxels_lit": lit}
+
+
 def _rigid(spec, n_phys: int, n_emu: int) -> dict:
     sc = make_hand_scene(spec, q_rad=spec.home_rad)
     cid = sc.client_id
@@ -48,13 +59,7 @@ def _rigid(spec, n_phys: int, n_emu: int) -> dict:
             p.applyExternalForce(s, -1, list(-nrm * 2.0), list(pos), p.WORLD_FRAME, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
 
-    for _ in range(30):
-        tick()
-    phys = _time(tick, n_phys)
-    emu = _time(lambda: tr.forward(field.compute(bodies), 0.0), n_emu)
-    lit = int((field.compute(bodies)[:, 2] > 0).sum())
-    p.disconnect(physicsClientId=cid)
-    return {"physics_ms_per_tick": phys * 1e3, "emulation_ms_per_sample": emu * 1e3, "taxels_lit": lit}
+    return _measure(cid, tick, 30, n_phys, field, tr, bodies, n_emu)
 
 
 def _soft(spec, n_phys: int, n_emu: int) -> dict:
@@ -77,13 +82,7 @@ def _soft(spec, n_phys: int, n_emu: int) -> dict:
         for _ in range(SUBSTEPS):
             p.stepSimulation(physicsClientId=cid)
 
-    for _ in range(5):
-        tick()
-    phys = _time(tick, n_phys)
-    emu = _time(lambda: tr.forward(field.compute(bodies), 0.0), n_emu)
-    lit = int((field.compute(bodies)[:, 2] > 0).sum())
-    p.disconnect(physicsClientId=cid)
-    return {"physics_ms_per_tick": phys * 1e3, "emulation_ms_per_sample": emu * 1e3, "taxels_lit": lit}
+    return _measure(cid, tick, 5, n_phys, field, tr, bodies, n_emu)
 
 
 def _world_trial(object_name: str, n_ticks: int) -> dict:
