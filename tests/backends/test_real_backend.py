@@ -121,10 +121,10 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
 
 def test_commands_outside_limits_are_clamped_and_rate_limited(rig, hand):
     with rig.hand as h:
-        obs = h.reset()
+        h.reset()
+        hold = h.can.target_rad.copy()  # the pose reset() holds (sampled before the first observation)
         h.command(hand.upper_rad + 5.0)
-        np.testing.assert_allclose(h.can.target_rad, np.minimum(obs.joint_pos_rad.clip(hand.lower_rad, hand.upper_rad)
-                                                                + 0.1, hand.upper_rad))
+        np.testing.assert_allclose(h.can.target_rad, np.minimum(hold + 0.1, hand.upper_rad))
         prev = h.can.target_rad
         for _ in range(25):
             h.command(hand.upper_rad + 5.0)
