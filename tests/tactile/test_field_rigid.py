@@ -262,3 +262,75 @@ def rigid_normal_reference(self, b, P, Fr, cps=None):
             ft[idx] += w[:, None] * Fl[None, :]
     return fn, ft
 
+
+
+def _shear_reference(field, stick, b, P, Fr, fn, ft):
+    """Per-body reference of the rigid stick-slip shear (``stick``: dict with 'active', 'anchor')."""
+    prm = field.params
+    touch_all = fn > prm.min_normal_N
+    sub = np.flatnonzero(touch_all | stick["active"])
+    out = np.zeros((field.n, 3))
+    out[:, 2] = fn
+    if len(sub) == 0:
+        stick["active"] = touch_all
+        return out
+    touch = touch_all[sub]
+    new = touch & ~stick["active"][sub]
+    Ps, Frs, fts = P[sub], Fr[sub], ft[sub]
+    anchor = stick["anchor"][sub]
+    bp, R = field._body_pose(b.body_id)
+    anchor[new] = (Ps[new] - bp) @ R
+    normals = Frs[:, :, 2]
+    d = anchor @ R.T + bp - Ps
+    d -= (d * normals).sum(1, keepdims=True) * normals
+    d[~touch] = 0.0
+    et = fts - (fts * normals).sum(1, keepdims=True) * normals
+    total = prm.shear_stiffness_N_per_m * d + et
+    lim = b.friction * field.taxel_friction[sub] * fn[sub]
+    mag = np.linalg.norm(total, axis=1)
+    slip = touch & (mag > lim)
+    total = total * np.where(slip, lim / np.maximum(mag, 1e-15), 1.0)[:, None]
+    anchor[slip] = (Ps[slip] + (total - et)[slip] / prm.shear_stiffness_N_per_m - bp) @ R
+    stick["anchor"][sub] = anchor
+    stick["active"] = touch_all
+    total[~touch] = 0.0
+    out[sub, 0] = (total * Frs[:, :, 0]).sum(1)
+    out[sub, 1] = (total * Frs[:, :, 1]).sum(1)
+    return out, int(slip.sum())
+
+
+def test_batched_field_with_stick_slip_equals_per_body_reference(rigid_scene, field, hand):
+    """compute() (all bodies in one pass, stacked stick state) = a per-body loop of the reference normal
+    and stick-slip models, sample by sample, with two bodies on one link, sliding, sticking and lifting."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    blk = make_box(cid, (0.002, 0.004, 0.004), c + n * 0.002 + sx * 0.003, mass_kg=0.05, friction=0.6)
+    ball = make_sphere(cid, 0.004, c + n * 0.004 - sx * 0.006, mass_kg=0.01, friction=0.9)
+    for body in (blk, ball):
+        only_collide_with(sc, body, ["link_1.0"])
+    bodies = [ref(blk, 0.6), ref(ball, 0.9)]
+    sticks = {b.body_id: {"active": np.zeros(field.n, bool), "anchor": np.zeros((field.n, 3))} for b in bodies}
+    slips = loaded = released = 0
+    for i in range(140):
+        lift = 100 <= i < 104  # the block leaves the skin for a while: its springs release
+        fb = n * 1.0 if lift else -n * 2.0 + sy * (0.8 if 30 <= i < 42 else 0.1)  # stick, slide, stick
+        for body, f in ((blk, fb), (ball, -n * (1.0 + 0.5 * np.sin(i / 6.0)))):
+            pos = p.getBasePositionAndOrientation(body, physicsClientId=cid)[0]
+            p.applyExternalForce(body, -1, list(map(float, f)), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        got = field.compute(bodies)
+        want = np.zeros((field.n, 3))
+        P, Fr = field.taxel_world()
+        for b in bodies:
+            fn, ft = rigid_normal_reference(field, b, P, Fr)
+            res = _shear_reference(field, sticks[b.body_id], b, P, Fr, fn, ft)
+            if isinstance(res, tuple):
+                res, k = res
+                slips += k
+            want += res
+        np.testing.assert_allclose(got, want, atol=1e-9)
+        loaded += int((want[:, 2] > 0).sum() > 0)
+        released += int(not sticks[blk]['active'].any())
+        for b in bodies:
+            np.testing.assert_array_equal(field._stick[b.body_id].active, sticks[b.body_id]["active"])
+    assert loaded > 130 and slips > 20 and released > 0

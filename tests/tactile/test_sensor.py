@@ -72,3 +72,22 @@ def test_bad_settings_raise(rigid_scene, hand):
         SimTactileSensor(w, rate_hz=200.0, spec=hand)
     with pytest.raises(ValueError, match="latency_s"):
         SimTactileSensor(w, latency_s=-1.0, spec=hand)
+
+
+def test_sensor_follows_a_new_object(rigid_scene, hand):
+    """The sensor reads the world's bodies again when its object changes (no stale body list)."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    w = _world(sc, None)
+    w.object = None
+    s = SimTactileSensor(w, seed=0, spec=hand)
+    c, n, _, _ = module_frame(sc, "10")
+    plate = make_box(cid, (0.002, 0.012, 0.012), c + n * 0.002, mass_kg=0.01)
+    only_collide_with(sc, plate, ["link_1.0"])
+    for _ in range(60):
+        pos = p.getBasePositionAndOrientation(plate, physicsClientId=cid)[0]
+        p.applyExternalForce(plate, -1, list(-n * 2.0), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        w.step_physics()
+    assert not s.sample_now(w.time_s).true_forces_N.any()  # no object yet
+    w.object = SimpleNamespace(body_id=plate, is_soft=False, spec=SimpleNamespace(friction=0.8))
+    idx = hand.layout.module_indices["10"]
+    assert s.sample_now(w.time_s).true_forces_N[idx, 2].sum() == pytest.approx(2.0, rel=0.05)

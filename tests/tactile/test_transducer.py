@@ -168,3 +168,41 @@ def test_forward_matches_per_taxel_reference(hand):
             v[:2] += tr.poisson[i, j] * sp[j, 2]
         ref[i] = tr.coupling[i] @ v
     np.testing.assert_allclose(got, ref, atol=1e-12)
+
+
+def test_forward_equals_plain_chain_with_noise_and_drift(hand):
+    """The fast path (per-module linear maps, idle shortcut, one random draw per sample) reads what the
+    plain chain reads from the same seed: dense spread / Poisson / coupling, play operator, then the
+    noise and (when time advances) the drift innovation, in that order."""
+    tr = Transducer.from_params(spec=hand, seed=11)
+    prm = tr.params
+    rng = np.random.default_rng(11)
+    nstd = np.array([prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB])
+    dstd = np.array([prm.drift_std_x_LSB, prm.drift_std_y_LSB, prm.drift_std_z_LSB])
+    drift = rng.standard_normal((368, 3)) * dstd
+    hyst, t_last = np.zeros((368, 3)), None
+    lay = hand.layout
+    press = np.zeros((368, 3))
+    for m, (fz, fx) in (("10", (0.8, 0.1)), ("03", (1.5, -0.2)), ("52", (0.3, 0.05))):
+        idx = lay.module_indices[m]
+        press[idx[: len(idx) // 2], 2], press[idx[: len(idx) // 2], 0] = fz, fx
+    steps = [(np.zeros((368, 3)), 0.0), (press, 0.05), (0.5 * press, 0.05), (press, 0.1), (np.zeros((368, 3)), 0.15),
+             (np.zeros((368, 3)), 0.2), (2.0 * press, 0.25), (0.2 * press, 0.3)]
+    for f, t in steps:
+        v = tr.spread @ f
+        v[:, :2] += np.einsum("ija,j->ia", tr.poisson, v[:, 2])
+        v = np.einsum("iab,ib->ia", tr.coupling, v)
+        h = prm.hysteresis_frac / 2
+        hyst = np.clip(hyst, v - h * np.abs(v), v + h * np.abs(v))
+        noise = rng.standard_normal((368, 3)) * nstd
+        if t_last is not None and t > t_last:
+            a = np.exp(-(t - t_last) / prm.drift_tau_s)
+            drift = a * drift + np.sqrt(1 - a * a) * dstd * rng.standard_normal((368, 3))
+        t_last = t
+        want = np.clip(np.rint(tr.baseline + drift + tr.sensitivity * hyst + noise), 0, 0xFFFF).astype(np.int64)
+        got = tr.forward(f, t).astype(np.int64)
+        if not f.any():
+            np.testing.assert_array_equal(got, want)
+        else:  # the linear maps are summed in another order: at most a rounding flip
+            assert np.abs(got - want).max() <= 1 and (got == want).mean() > 0.999
+        np.testing.assert_allclose(tr.state.drift, drift, rtol=0, atol=1e-9)

@@ -82,7 +82,9 @@ def world_bodies(world) -> list[BodyRef]:
         out.append(BodyRef(int(obj.body_id), soft, _soft_stiffness(spec) if soft else float("inf"), fr))
     table = getattr(world, "table_id", None)
     if table is not None and table >= 0:
-        fr = p.getDynamicsInfo(table, -1, physicsClientId=world.client_id)[1]
+        # the lawn is link 0 of the table (a prismatic joint on a fixed base); a jointless table is its base
+        link = 0 if p.getNumJoints(table, physicsClientId=world.client_id) > 0 else -1
+        fr = p.getDynamicsInfo(table, link, physicsClientId=world.client_id)[1]
         out.append(BodyRef(int(table), False, float("inf"), float(fr)))
     return out
 
@@ -119,6 +121,7 @@ class SimTactileSensor:
         """Clear the field state, the transducer state (re-seeded) and the delay line."""
         self.field.reset()
         self.transducer.reset(seed=seed)
+        self._bodies_cache: tuple | None = None
         self._buf.clear()
         self._next_t = float(getattr(self.world, "time_s", 0.0))
         self._count = 0
@@ -130,9 +133,18 @@ class SimTactileSensor:
         return TactileSample(time_s=t_s, counts=counts, forces_N=self.transducer.to_newtons(counts),
                              true_forces_N=forces, message=self._count)
 
+    def _bodies(self) -> list[BodyRef]:
+        """:func:`world_bodies`, re-read when the world's object or table changes (and at ``reset``)."""
+        obj = getattr(self.world, "object", None)
+        key = (getattr(obj, "body_id", None), getattr(self.world, "table_id", None))
+        cached = self._bodies_cache
+        if cached is None or cached[0] is not obj or cached[1] != key:
+            cached = self._bodies_cache = (obj, key, world_bodies(self.world))
+        return cached[2]
+
     def sample_now(self, t_s: float) -> TactileSample:
         """Compute one sample at ``t_s`` from the current physics state (not queued)."""
-        return self._make(t_s, self.field.compute(world_bodies(self.world)))
+        return self._make(t_s, self.field.compute(self._bodies()))
 
     def maybe_sample(self, t_s: float) -> TactileSample | None:
         """Call after every physics step: samples if a sample time is due and queues it."""

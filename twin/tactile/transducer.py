@@ -13,6 +13,11 @@ Signal chain per sample (all vectorised over the 368 taxels, server order):
 5. counts = baseline + drift + sensitivity (per taxel, per axis; LSB/N) * F + noise, rounded
    and clamped to 0..65535. Drift is an Ornstein-Uhlenbeck walk per taxel/axis.
 
+Steps 1-3 are linear and never mix modules: they run as one precomputed (3 m, 3 m) matrix per
+module that carries load (an unloaded skin reads exactly 0 before step 5). Per sample the noise
+and the drift innovation come from one draw of the seeded generator (same stream as drawing them
+one after the other).
+
 The inverse (``to_newtons``) uses the baseline and sensitivities only (as XELA's calibrated
 output does). Calibration against real recordings enters via :func:`fit_baseline` /
 :func:`fit_sensitivity` and :meth:`Transducer.with_calibration`.
@@ -226,57 +231,123 @@ class Transducer:
             s = np.where(np.isfinite(s_in), s_in, s)
             nom = s
         t = replace(self, baseline=b, sensitivity=s, nominal_sensitivity=nom, state=None)
-        t._sp_cache = None
+        t._blk_cache = None
         t.reset(seed=None)
         return t
 
     # ------------------------------------------------------------------ run
     def reset(self, *, seed: int | None = None) -> None:
-        """Clear hysteresis, draw a fresh drift state from ``seed``."""
+        """Clear hysteresis, draw a fresh drift state from ``seed`` (and build the per-module maps once)."""
+        self._blocks()
+        self._scale_cache: dict[tuple, tuple[float, np.ndarray]] = {}
         self.rng = np.random.default_rng(seed)
         dstd = np.array([self.params.drift_std_x_LSB, self.params.drift_std_y_LSB, self.params.drift_std_z_LSB])
         self.state = _State(hyst=np.zeros((N_TAXELS, 3)), drift=self.rng.standard_normal((N_TAXELS, 3)) * dstd)
 
-    def _drift(self, t_s: float) -> np.ndarray:
-        st = self.state
-        dstd = np.array([self.params.drift_std_x_LSB, self.params.drift_std_y_LSB, self.params.drift_std_z_LSB])
-        if st.t_last is not None and t_s > st.t_last:
-            a = np.exp(-(t_s - st.t_last) / self.params.drift_tau_s)
-            st.drift = a * st.drift + np.sqrt(1 - a * a) * dstd * self.rng.standard_normal((N_TAXELS, 3))
-        st.t_last = t_s
-        return st.drift
-
     def transduce(self, forces_N: np.ndarray) -> np.ndarray:
         """Deterministic part: (368, 3) N -> (368, 3) float N-equivalent after spread/Poisson/coupling/hysteresis."""
+        return self._transduce(forces_N)[0]
+
+    def _transduce(self, forces_N: np.ndarray) -> tuple[np.ndarray, bool]:
+        """:meth:`transduce` and whether any reading is non-zero (False: the result is all zeros).
+
+        Spread, Poisson shear and coupling are one linear map per module (they never mix modules),
+        applied only to the modules that carry load; an unloaded taxel reads exactly 0 (the play
+        operator clips its state to the band ``[0, 0]``), so an idle skin costs no arithmetic.
+        """
         f = np.asarray(forces_N, float)
         if f.shape != (N_TAXELS, 3):
             raise ValueError(f"forces_N must be (368, 3), got {f.shape}")
-        S, Px, Py = self._sparse()
-        f = S @ f  # same-module magnetic spread
-        f[:, 0] += Px @ f[:, 2]  # Poisson shear from neighbours' normal load
-        f[:, 1] += Py @ f[:, 2]
-        f = (self.coupling @ f[:, :, None])[:, :, 0]
-        h = self.params.hysteresis_frac / 2
-        y = np.clip(self.state.hyst, f - h * np.abs(f), f + h * np.abs(f))
+        if not f.any():
+            self.state.hyst = np.zeros((N_TAXELS, 3))
+            return self.state.hyst, False
+        perm, inv, module_of3, bounds, blocks = self._blocks()
+        fp = f[perm]  # taxels grouped by module: each module is one contiguous slice
+        lin = np.zeros((N_TAXELS, 3))
+        for m in np.flatnonzero(np.bincount(module_of3, weights=np.abs(fp.ravel()))).tolist():  # loaded modules
+            s, e = bounds[m]
+            lin[s:e] = (blocks[m] @ fp[s:e].ravel()).reshape(e - s, 3)
+        lin = lin[inv]  # back to server order
+        band = (self.params.hysteresis_frac / 2) * np.abs(lin)
+        y = np.minimum(np.maximum(self.state.hyst, lin - band), lin + band)  # = clip (band >= 0)
         self.state.hyst = y
-        return y
+        return y, True
 
-    def _sparse(self):
-        """Sparse (CSR) spread and Poisson matrices: only same-module neighbours are non-zero."""
-        if getattr(self, "_sp_cache", None) is None:
-            from scipy import sparse
+    def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int]], list[np.ndarray]]:
+        """Per-module linear maps (cached), with the taxels grouped by module: ``perm`` (368,) server
+        index of each grouped position, ``inv`` (368,) its inverse, the module of each grouped force
+        component (1104,), each module's slice ``(start, end)`` and its (3 m, 3 m) map of the module's
+        flattened (m, 3) forces (spread, then Poisson shear from the spread normal loads, then the
+        per-taxel 3x3 coupling). Entries of ``spread`` / ``poisson`` across modules (none for
+        :meth:`from_params`) merge those modules into one block."""
+        if getattr(self, "_blk_cache", None) is None:
+            from scipy.sparse.csgraph import connected_components
 
-            self._sp_cache = (sparse.csr_matrix(self.spread), sparse.csr_matrix(self.poisson[..., 0]),
-                              sparse.csr_matrix(self.poisson[..., 1]))
-        return self._sp_cache
+            link = (self.spread != 0) | (self.poisson != 0).any(axis=-1)
+            same = self.spec.layout.module_id[:, None] == self.spec.layout.module_id[None, :]
+            _, module_of = connected_components(link | link.T | same, directed=False)
+            perm = np.argsort(module_of, kind="stable")
+            counts = np.bincount(module_of)
+            ends = np.cumsum(counts)
+            bounds = [(int(e - c), int(e)) for c, e in zip(counts, ends)]
+            blocks = []
+            for s, e in bounds:
+                idx = perm[s:e]
+                S = self.spread[np.ix_(idx, idx)]  # (m, m)
+                PS = np.einsum("ija,jk->aik", self.poisson[np.ix_(idx, idx)], S)  # (2, m, m): shear from normals
+                V = np.zeros((len(idx), 3, len(idx), 3))  # V[i, a, k, b]: reading i, axis a per force k, axis b
+                for ax in range(3):
+                    V[:, ax, :, ax] = S
+                V[:, 0, :, 2] += PS[0]
+                V[:, 1, :, 2] += PS[1]
+                A = np.einsum("ica,iakb->ickb", self.coupling[idx], V)
+                blocks.append(np.ascontiguousarray(A.reshape(3 * len(idx), 3 * len(idx))))
+            self._blk_cache = (perm, np.argsort(perm), np.repeat(module_of[perm], 3), bounds, blocks)
+        return self._blk_cache
 
     def forward(self, forces_N: np.ndarray, t_s: float = 0.0) -> np.ndarray:
-        """(368, 3) N in taxel frames -> (368, 3) uint16 raw counts (server order) at time ``t_s``."""
-        y = self.transduce(forces_N)
-        noise = self.rng.standard_normal((N_TAXELS, 3)) * np.array(
-            [self.params.noise_std_x_LSB, self.params.noise_std_y_LSB, self.params.noise_std_z_LSB])
-        c = self.baseline + self._drift(t_s) + self.sensitivity * y + noise
-        return np.clip(np.rint(c), 0, 0xFFFF).astype(np.uint16)
+        """(368, 3) N in taxel frames -> (368, 3) uint16 raw counts (server order) at time ``t_s``.
+
+        Random numbers per sample: the noise (368, 3), then, if ``t_s`` advanced, the innovation of
+        the Ornstein-Uhlenbeck drift (368, 3), in one draw.
+        """
+        y, nonzero = self._transduce(forces_N)
+        st = self.state
+        if st.t_last is not None and t_s > st.t_last:
+            a, scale = self._step_scale(t_s - st.t_last)
+            z = self.rng.standard_normal((2, N_TAXELS, 3))
+            z *= scale  # noise std; drift innovation std
+            st.drift *= a
+            st.drift += z[1]
+        else:
+            z = self.rng.standard_normal((1, N_TAXELS, 3))
+            z *= self._step_scale(0.0)[1][:1]
+        st.t_last = t_s
+        c = self.baseline + st.drift
+        if nonzero:  # y == 0 adds nothing
+            c += self.sensitivity * y
+        c += z[0]
+        np.rint(c, out=c)
+        np.maximum(c, 0, out=c)
+        np.minimum(c, 0xFFFF, out=c)
+        return c.astype(np.uint16)
+
+    def _step_scale(self, dt_s: float) -> tuple[float, np.ndarray]:
+        """Drift decay ``a = exp(-dt / tau)`` and the (2, 1, 3) std of the sample's normals: noise, then
+        the drift innovation ``sqrt(1 - a^2) drift_std`` (cached per step length and parameters)."""
+        prm = self.params
+        key = (dt_s, prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB, prm.drift_std_x_LSB,
+               prm.drift_std_y_LSB, prm.drift_std_z_LSB, prm.drift_tau_s)
+        cache = self._scale_cache
+        hit = cache.get(key)
+        if hit is None:
+            a = np.exp(-dt_s / prm.drift_tau_s)
+            s = np.sqrt(1 - a * a)
+            scale = np.array([key[1:4], (s * prm.drift_std_x_LSB, s * prm.drift_std_y_LSB, s * prm.drift_std_z_LSB)])
+            if len(cache) > 256:
+                cache.clear()
+            hit = cache[key] = (a, scale[:, None, :])
+        return hit
 
     def to_newtons(self, counts: np.ndarray) -> np.ndarray:
         """(..., 368, 3) counts -> (..., 368, 3) float N via baseline and nominal sensitivity."""
