@@ -83,7 +83,30 @@ def test_soft_sponge_succeeds():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="PET-bottle bag: axis error 25-60° after the grasp, 1/5 in the eval (see report)", strict=False)
-def test_soft_bag_succeeds():
+def test_stuffed_apple_succeeds():
+    # a sphere that rolls: it must be caged between the hooked fingers and the thumb
+    s = run_sim_trial("stuffed_apple", None, 0, "demo").meta.success
+    assert s["success"], s
+
+
+@pytest.mark.slow
+def test_soft_bag_at_90_succeeds():
     s = run_sim_trial("pet_bottle_bag", 90.0, 0, "demo").meta.success
     assert s["success"], s
+
+
+@pytest.mark.slow
+def test_box_at_45_is_turned_toward_the_palm_axis():
+    # closed loop on yaw: the log shows the alignment pulls and the yaw error shrinking
+    from twin.backends.sim import SimBackend
+    from twin.control.loop import run_episode
+    from twin.control.tasks import build_scene
+
+    with SimBackend() as b:
+        ctrl = ScriptedDemonstrator(b.spec)
+        run_episode(b, ctrl, 330, seed=2, scene=build_scene("corrugated_box", 45.0, 2))
+        yaw_end = object_yaw_deg(b.observe().privileged.object_pose[3:])
+    notes = [note for _, _, note in ctrl.log]
+    assert any(n.startswith("align pull with index") for n in notes), notes  # the paper's finger for 45°
+    assert any(n.startswith("thumb pushes the near face out") for n in notes), notes
+    assert abs(yaw_end - 90.0) < 25.0, (yaw_end, notes)  # from 45° ± 3° at the start

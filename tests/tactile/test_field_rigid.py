@@ -204,7 +204,7 @@ def test_batched_rigid_field_equals_per_link_reference():
                 continue
             P, Fr = f.taxel_world()
             for br in world_bodies(b.world):
-                a_fn, a_ft = f._rigid_normal(br, P, Fr)
+                a_fn, a_ft = f._rigid_normal(br)
                 r_fn, r_ft = rigid_normal_reference(f, br, P, Fr)
                 np.testing.assert_allclose(a_fn, r_fn, atol=1e-12)
                 np.testing.assert_allclose(a_ft, r_ft, atol=1e-12)
@@ -334,3 +334,94 @@ def test_batched_field_with_stick_slip_equals_per_body_reference(rigid_scene, fi
         for b in bodies:
             np.testing.assert_array_equal(field._stick[b.body_id].active, sticks[b.body_id]["active"])
     assert loaded > 130 and slips > 20 and released > 0
+
+
+def _table_like(sc, gap_m: float = 0.0005, half=(0.001, 0.015, 0.015)):
+    """A World-style table in front of module 10: a fixed base without collision shape and a box on link 0,
+    on a prismatic joint along the module normal (its face ``gap_m`` from the skin). Returns (body, n)."""
+    from twin.tactile.scenes import quat_from_axes
+
+    cid = sc.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half), physicsClientId=cid)
+    body = p.createMultiBody(baseMass=0, basePosition=list(c + n * 0.02), baseOrientation=quat_from_axes(n, sx, sy),
+                             linkMasses=[0.05], linkCollisionShapeIndices=[col], linkVisualShapeIndices=[-1],
+                             linkPositions=[[-0.02 + half[0] + gap_m, 0, 0]], linkOrientations=[[0, 0, 0, 1]],
+                             linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
+                             linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[[1, 0, 0]],
+                             physicsClientId=cid)
+    p.setJointMotorControl2(body, 0, p.VELOCITY_CONTROL, force=0, physicsClientId=cid)
+    p.changeDynamics(body, 0, lateralFriction=0.8, physicsClientId=cid)
+    for link in set(sc.link_index.values()):
+        for own in (-1, 0):
+            p.setCollisionFilterPair(sc.hand_id, body, link, own, int(link == sc.link_index["link_1.0"] and own == 0),
+                                     physicsClientId=cid)
+    return body, n
+
+
+def test_table_box_on_link_0_gives_the_exact_distance(rigid_scene, field, hand):
+    """The table's collision box lives on link 0 (its base has none): the field uses that box (exact signed
+    distance, following the link when it moves along its joint) instead of the paraboloid fallback."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    body, n = _table_like(sc)
+    shapes = field._shapes_of(body)
+    assert len(shapes) == 1 and shapes[0].geom == p.GEOM_BOX
+    idx = hand.layout.module_indices[MODULE]
+    P, Fr = field.taxel_world()
+    face = np.array(p.getLinkState(body, 0, computeForwardKinematics=1, physicsClientId=cid)[0]) - n * 0.001
+    gaps = field._sdf(body, P[idx])
+    np.testing.assert_allclose(gaps, (P[idx] - face) @ -n, atol=2e-5)  # plane of the face (module ~ flat)
+    p.resetJointState(body, 0, 0.004, physicsClientId=cid)  # retract by 4 mm
+    np.testing.assert_allclose(field._sdf(body, P[idx]), gaps + 0.004, atol=1e-9)
+    p.resetJointState(body, 0, 0.0, physicsClientId=cid)
+    # pressed onto the skin: a flat plate on link 0 loads the module evenly and conserves the force
+    for _ in range(100):
+        pos = p.getLinkState(body, 0, computeForwardKinematics=1, physicsClientId=cid)[0]
+        p.applyExternalForce(body, 0, list(-n * 2.0), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+    out = field.compute([ref(body)])
+    assert out[idx, 2].sum() == pytest.approx(2.0, rel=0.15)
+    assert (out[idx, 2] > 0).all() and out[idx, 2].max() < 2 * out[idx, 2].min()
+    # the batched path equals the per-link reference with the same (exact) distance
+    P, Fr = field.taxel_world()
+    fn, ft = field._rigid_normal(ref(body))
+    r_fn, r_ft = rigid_normal_reference(field, ref(body), P, Fr)
+    np.testing.assert_allclose(fn, r_fn, atol=1e-12)
+    np.testing.assert_allclose(ft, r_ft, atol=1e-12)
+    np.testing.assert_allclose(out[:, 2], fn, atol=1e-12)
+
+
+def test_mesh_body_uses_the_paraboloid_fallback_like_the_reference(rigid_scene, field, hand):
+    """A mesh (no exact distance): the batched field's paraboloid fallback equals the per-link reference,
+    two bodies (a mesh and a sphere) at once."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    v = np.array([[x, y, z] for x in (-2e-3, 2e-3) for y in (-4e-3, 4e-3) for z in (-4e-3, 4e-3)])
+    col = p.createCollisionShape(p.GEOM_MESH, vertices=v.tolist(), physicsClientId=cid)
+    from twin.tactile.scenes import quat_from_axes
+
+    mesh = p.createMultiBody(0.02, col, basePosition=list(c + n * 0.0021 + sx * 0.002),
+                             baseOrientation=quat_from_axes(n, sx, sy), physicsClientId=cid)
+    ball = make_sphere(cid, 0.004, c + n * 0.004 - sx * 0.006, mass_kg=0.01, friction=0.9)
+    for body in (mesh, ball):
+        only_collide_with(sc, body, ["link_1.0"])
+    bodies = [ref(mesh, 0.7), ref(ball, 0.9)]
+    assert field._sdf(mesh, np.zeros((1, 3))) is None
+    checked = 0
+    for i in range(60):
+        for body in (mesh, ball):
+            pos = p.getBasePositionAndOrientation(body, physicsClientId=cid)[0]
+            p.applyExternalForce(body, -1, list(-n * 1.5), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        out = field.compute(bodies)
+        P, Fr = field.taxel_world()
+        want = np.zeros(field.n)
+        for b in bodies:
+            fn, ft = field._rigid_normal(b)
+            r_fn, r_ft = rigid_normal_reference(field, b, P, Fr)
+            np.testing.assert_allclose(fn, r_fn, atol=1e-12)
+            np.testing.assert_allclose(ft, r_ft, atol=1e-12)
+            want += fn
+        np.testing.assert_allclose(out[:, 2], want, atol=1e-12)
+        checked += int(want.sum() > 0.5)
+    assert checked > 30

@@ -91,3 +91,50 @@ def test_sensor_follows_a_new_object(rigid_scene, hand):
     w.object = SimpleNamespace(body_id=plate, is_soft=False, spec=SimpleNamespace(friction=0.8))
     idx = hand.layout.module_indices["10"]
     assert s.sample_now(w.time_s).true_forces_N[idx, 2].sum() == pytest.approx(2.0, rel=0.05)
+
+
+def test_world_bodies_use_the_applied_object_friction(rigid_scene, hand):
+    """The object's friction is the one in force: the engine's (the world randomises it: nominal x scale),
+    for a soft object the applied value the world recorded, else the spec's."""
+    from twin.tactile.sensor import world_bodies
+
+    sc, cid = rigid_scene, rigid_scene.client_id
+    plate = make_box(cid, (0.002, 0.012, 0.012), [0.3, 0.0, 0.0], mass_kg=0.01, friction=0.8)
+    w = _world(sc, plate)  # its record says 0.8 (nominal)
+    p.changeDynamics(plate, -1, lateralFriction=0.8 * 1.13, physicsClientId=cid)  # what the world applied
+    assert world_bodies(w)[0].friction == pytest.approx(0.8 * 1.13)
+    s = SimTactileSensor(w, seed=0, spec=hand)
+    assert s._bodies()[0].friction == pytest.approx(0.8 * 1.13)
+    soft = SimpleNamespace(body_id=plate, is_soft=True, spec=SimpleNamespace(friction=0.8, name="sponge"))
+    w.object = soft
+    assert world_bodies(w)[0].friction == pytest.approx(0.8)  # nothing recorded: the spec's
+    w.scene_params = lambda: {"object": "sponge", "friction": 0.7}
+    assert world_bodies(w)[0].friction == pytest.approx(0.7)  # the scene parameters of the last reset
+    w.scene_params = lambda: {"object": "duck_figure", "friction": 0.3}
+    assert world_bodies(w)[0].friction == pytest.approx(0.8)  # another object's: not used
+    soft.friction = 0.65
+    assert world_bodies(w)[0].friction == pytest.approx(0.65)  # an applied value on the record
+
+
+def test_world_bodies_follow_the_randomised_world():
+    """On the real World (randomisation on): object and lawn frictions are the randomised ones."""
+    from twin.sim.objects import load_object_spec
+    from twin.sim.world import World
+    from twin.tactile.sensor import world_bodies
+
+    nominal = load_object_spec("corrugated_box").friction
+    w = World()
+    try:
+        scales = []
+        for seed in (0, 3):
+            w.reset(seed=seed)
+            obj, table = world_bodies(w)
+            sp = w.scene_params()
+            assert sp["randomized"] and sp["object"] == "corrugated_box"
+            assert obj.body_id == w.object.body_id and table.body_id == w.table_id
+            assert obj.friction == pytest.approx(nominal * sp["friction_scale"])
+            assert table.friction == pytest.approx(sp["lawn_friction"])
+            scales.append(sp["friction_scale"])
+        assert scales[0] != scales[1]
+    finally:
+        w.close()

@@ -171,12 +171,16 @@ def test_forward_matches_per_taxel_reference(hand):
 
 
 def test_forward_equals_plain_chain_with_noise_and_drift(hand):
-    """The fast path (per-module linear maps, idle shortcut, one random draw per sample) reads what the
-    plain chain reads from the same seed: dense spread / Poisson / coupling, play operator, then the
-    noise and (when time advances) the drift innovation, in that order."""
+    """The fast path (per-size-group linear maps, idle shortcut, random part drawn ahead in blocks) reads
+    what the plain chain reads from the same seed: dense spread / Poisson / coupling, play operator,
+    then per sample the noise and the drift innovation (drawn for every sample, used only when the time
+    advances; steps taken to 1 ns), over more samples than one block, with a change of step length
+    inside a block and with alternating steps."""
+    from twin.tactile.transducer import AHEAD_SAMPLES, UNIFORM_MID, UNIFORM_SCALE
+
     tr = Transducer.from_params(spec=hand, seed=11)
     prm = tr.params
-    rng = np.random.default_rng(11)
+    rng = np.random.Generator(np.random.SFC64(11))  # the transducer's generator
     nstd = np.array([prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB])
     dstd = np.array([prm.drift_std_x_LSB, prm.drift_std_y_LSB, prm.drift_std_z_LSB])
     drift = rng.standard_normal((368, 3)) * dstd
@@ -186,23 +190,78 @@ def test_forward_equals_plain_chain_with_noise_and_drift(hand):
     for m, (fz, fx) in (("10", (0.8, 0.1)), ("03", (1.5, -0.2)), ("52", (0.3, 0.05))):
         idx = lay.module_indices[m]
         press[idx[: len(idx) // 2], 2], press[idx[: len(idx) // 2], 0] = fz, fx
-    steps = [(np.zeros((368, 3)), 0.0), (press, 0.05), (0.5 * press, 0.05), (press, 0.1), (np.zeros((368, 3)), 0.15),
-             (np.zeros((368, 3)), 0.2), (2.0 * press, 0.25), (0.2 * press, 0.3)]
-    for f, t in steps:
+    zero = np.zeros((368, 3))
+    steps = [(zero, 0.0), (press, 0.05), (0.5 * press, 0.05), (press, 0.1), (zero, 0.15), (zero, 0.2),
+             (2.0 * press, 0.25), (0.2 * press, 0.3)]
+    t = 0.3
+    for k in range(AHEAD_SAMPLES + 10):  # into the second block; the step changes to 20 ms and back
+        t += 0.02 if 5 <= k < 9 else 0.05
+        steps.append((press * (k % 3) / 2, t))
+    tick = round(t * 240)
+    for k in range(12):  # 83 Hz on 240 Hz physics: steps of 3 and 2 physics steps, alternating
+        tick += 3 if k % 2 else 2
+        steps.append((press * (k % 2), tick / 240.0))
+    for n, (f, t) in enumerate(steps):
+        if n % AHEAD_SAMPLES == 0:  # the generator's stream: noise, then 16 innovation bits per value, per block
+            noise = rng.standard_normal((AHEAD_SAMPLES, 368, 3))
+            bits = rng.bit_generator.random_raw(AHEAD_SAMPLES * 368 * 3 // 4).view(np.uint16)
+            innovation = (bits.reshape(AHEAD_SAMPLES, 368, 3) - UNIFORM_MID) * UNIFORM_SCALE
         v = tr.spread @ f
         v[:, :2] += np.einsum("ija,j->ia", tr.poisson, v[:, 2])
         v = np.einsum("iab,ib->ia", tr.coupling, v)
         h = prm.hysteresis_frac / 2
         hyst = np.clip(hyst, v - h * np.abs(v), v + h * np.abs(v))
-        noise = rng.standard_normal((368, 3)) * nstd
         if t_last is not None and t > t_last:
-            a = np.exp(-(t - t_last) / prm.drift_tau_s)
-            drift = a * drift + np.sqrt(1 - a * a) * dstd * rng.standard_normal((368, 3))
+            a = np.exp(-round(t - t_last, 9) / prm.drift_tau_s)
+            drift = a * drift + np.sqrt(1 - a * a) * dstd * innovation[n % AHEAD_SAMPLES]
         t_last = t
-        want = np.clip(np.rint(tr.baseline + drift + tr.sensitivity * hyst + noise), 0, 0xFFFF).astype(np.int64)
-        got = tr.forward(f, t).astype(np.int64)
+        want = np.clip(np.rint(noise[n % AHEAD_SAMPLES] * nstd + tr.baseline + drift + tr.sensitivity * hyst), 0,
+                       0xFFFF).astype(np.int64)
+        counts, newtons = tr.sample(f, t)
+        got = counts.astype(np.int64)
         if not f.any():
             np.testing.assert_array_equal(got, want)
         else:  # the linear maps are summed in another order: at most a rounding flip
             assert np.abs(got - want).max() <= 1 and (got == want).mean() > 0.999
         np.testing.assert_allclose(tr.state.drift, drift, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(newtons, tr.to_newtons(counts))
+
+
+def test_drift_innovations_have_zero_mean_and_unit_variance():
+    """16 uniform bits -> the drift innovation: exactly zero mean and unit variance over all values."""
+    from twin.tactile.transducer import UNIFORM_MID, UNIFORM_SCALE
+
+    u = (np.arange(65536) - UNIFORM_MID) * UNIFORM_SCALE
+    assert abs(u.mean()) < 1e-12 and u.var() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_drift_is_an_ou_walk_with_the_configured_std_and_time_constant(hand):
+    """Noise-free, the rest reading's drift has the stationary std and the lag correlation exp(-lag / tau)."""
+    prm = dataclasses.replace(TransducerParams(), noise_std_x_LSB=0, noise_std_y_LSB=0, noise_std_z_LSB=0,
+                              drift_tau_s=1.0)
+    tr = Transducer.from_params(prm, spec=hand, seed=4)
+    d = []
+    for k in range(400):  # 20 s at 20 Hz
+        tr.sample(np.zeros((368, 3)), 0.05 * k)
+        d.append(tr.state.drift.copy())
+    d = np.array(d)  # (400, 368, 3)
+    np.testing.assert_allclose(d.std(axis=(0, 1)), [prm.drift_std_x_LSB, prm.drift_std_y_LSB, prm.drift_std_z_LSB],
+                               rtol=0.15)
+    z = (d / d.std(axis=(0, 1)))
+    for lag in (2, 10):
+        r = (z[lag:] * z[:-lag]).mean()
+        assert r == pytest.approx(np.exp(-0.05 * lag / prm.drift_tau_s), abs=0.08)
+
+
+def test_samples_do_not_share_memory(hand):
+    """Readings handed out are independent arrays: later samples never change an earlier one."""
+    tr = Transducer.from_params(spec=hand, seed=2)
+    f = np.zeros((368, 3))
+    f[hand.layout.module_indices["10"], 2] = 0.5
+    outs = [tr.sample(f if k % 2 else np.zeros((368, 3)), 0.05 * k) for k in range(40)]
+    copies = [(c.copy(), n.copy()) for c, n in outs]
+    for k in range(40):
+        tr.sample(f, 2.0 + 0.05 * k)
+    for (c, n), (c0, n0) in zip(outs, copies):
+        np.testing.assert_array_equal(c, c0)
+        np.testing.assert_array_equal(n, n0)

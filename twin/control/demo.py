@@ -8,18 +8,21 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
 
 1. ``touch``  - lower the index/middle/ring fingertips onto the object's top, hold briefly, and
    lift them again (the paper's "the hand touches the object by lowering its fingers ... then
-   moves up").
+   moves up"). The thumb stays swung out.
 2. ``align``  - long objects only, closed loop on the object yaw: while |yaw - 90°| > tolerance
-   (and at most ``max_align_pulls`` times) one finger reaches over the object, hooks behind its
-   far face and pulls it toward the palm. yaw < 90° (far end on the index side, paper: 45°) →
-   index finger; yaw > 90° (far end on the ring side, paper: 135°) → ring ("little") finger;
-   near 90° → middle finger. A finger that cannot reach behind the face (checked with IK) is
-   replaced by the reachable neighbour closest to it.
-3. ``drag``   - index + middle + ring hook the far face together and pull the object under the palm
-   (``drag_pulls`` times); the three tips form a straight edge, which also squares a long
-   object's face to the palm axis.
-4. ``grasp``  - all fingers curl under the object and the thumb closes, with a leader overshoot
-   that presses the object against the palm; held to the end of the trial.
+   (and at most ``max_align_pulls`` times) one finger reaches over the object along a straight
+   tip path, hooks behind its far long face as near the far end as it can reach, and pulls
+   perpendicular to the object's axis. The finger with the longest lever wins, ties going to the
+   paper's choice (yaw < 90°: index, yaw > 90°: ring ("little"), near 90°: middle). A far-end pull
+   turns the object about its near end, which sweeps it toward the palm; so after each pull the
+   thumb pushes the near face back out (where it reaches: yaw < 90°), and when the near end lies on
+   the thumb's side (yaw > 90°) the thumb waits behind it from the start.
+3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop; index +
+   middle + ring hook the far face together and pull the object onto it (``drag_pulls`` at most;
+   none if it is already there); the three tips form a straight edge that squares the face.
+4. ``grasp``  - a pinch: the fingers stay hooked behind the far face, the thumb behind the near
+   face, and both get a leader overshoot past the faces (the PD law turns it into squeeze force),
+   held to the end of the trial.
 
 Soft objects use a smaller leader lead while pulling (weaker force: ``soft_lead_scale``) and slower
 motions (``soft_time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
@@ -46,6 +49,7 @@ from twin.hand.kinematics import TIP_LINKS, kinematics
 from twin.hand.spec import FINGER_JOINTS, HandSpec
 
 FINGERS = ("index", "middle", "ring")
+THUMB_IK_SEEDS = ((1.0, 0.6, 0.8, 0.8), (1.3, 0.3, 0.5, 0.5))  # swung-in thumb poses (rad) that seed its IK
 
 
 @dataclass
@@ -69,38 +73,57 @@ class DemoConfig:
     release_ticks: int = 10              # lift the tip and straighten again
     hook_clearance_m: float = 0.014      # fingertip-frame x behind the far face
     hook_height_m: float = 0.03         # fingertip-frame z above the table top during the pull
+    pull_height_frac: float = 0.6        # ... but at most this fraction of the object's height
     approach_height_m: float = 0.03      # extra height above the hook before lowering onto it
     drag_end_x_m: float = 0.035          # fingertip x at the end of a pull (world, m), at the latest
-    object_stop_x_m: float = -0.005      # a drag pull ends when the object's near (-x) side would be here
-    thumb_wall_during_drag: bool = True  # True: the thumb hangs at the wrist as a stop during the drag
-    align_pull_length_m: float = 0.04    # an alignment pull drags the far face this far
+    object_stop_x_m: float = 0.015       # a drag pull ends when the object's near (-x) side would be here
+    align_pull_length_m: float = 0.04    # an alignment pull moves the hooked tip this far
     max_reach_error_m: float = 0.006     # IK residual above which a hook is "not reachable"
     # --- align (phase 2)
     align_tol_deg: float = 6.0           # stop aligning when |yaw - 90°| <= this
     middle_band_deg: float = 10.0        # |yaw - 90°| below this: middle finger pulls
     max_align_pulls: int = 6
+    thumb_assist_m: float = 0.035        # after an alignment pull the thumb pushes the near face out this far
+                                         # (where it reaches; 0 = off)
+    thumb_assist_lever: tuple[float, float] = (0.3, 0.7)  # ... on the near face, this fraction of the half
+                                         # length from the centre (nearer the end its side knocks the end face)
+    thumb_assist_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
+                                         # side (yaw > 90°)
+    stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
+    near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
+    thumb_in_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
     # --- drag (phase 3)
     drag_pulls: int = 2
-    # --- grasp (phase 4)
-    grasp_deadline_tick: int = 470       # the grasp starts at the latest here
-    grasp_close_ticks: int = 40
-    thumb_close_ticks: int = 20
-    thumb_pre_rad: tuple[float, float, float, float] = (1.0, 0.6, 0.8, 0.8)  # swung in, tip clear of the lawn
-    thumb_wall_rad: tuple[float, float, float, float] = (1.25, 0.6, 0.0, 0.7)  # hangs at the wrist: a stop
-    grasp_tip_shift_m: tuple[float, float] = (-0.01, 0.02)  # grasp: tips move this (dx, dz) from the drag end
-    grasp_squeeze_rad: tuple[float, float, float] = (0.3, 0.6, 0.6)  # leader overshoot j1..j3 (hard objects)
-    grasp_thumb_squeeze_rad: tuple[float, float, float, float] = (0.0, 0.3, 0.4, 0.4)  # thumb presses too (box 90°: 2/5 -> 4/5)
+    drag_skip_m: float = 0.01            # near face this close to the thumb: the next pull is the final (hooking) one
+    # --- grasp (phase 4): a pinch between the hooked fingers (far face) and the thumb (near face)
+    grasp_deadline_tick: int = 470       # the final (hooking) drag pull starts at the latest here
+    thumb_above_ticks: int = 14          # thumb: start pose -> above the point behind the near face
+    thumb_lower_ticks: int = 10          # -> down behind the near face
+    squeeze_ticks: int = 10              # squeeze ramps in over this
+    thumb_heights_m: tuple[float, ...] = (0.03, 0.02)  # thumb tip centre above the table top at the pinch
+                                         # (tried in order; lower reaches nearer the wrist)
+    thumb_gap_m: float = 0.015           # thumb tip centre behind the near face (~ the tip radius + 3 mm)
+    thumb_contact_m: float = 0.004       # a drag pull brings the near face this far past the free gap
+    thumb_min_x_m: float = -0.015        # the thumb tip reaches the lawn between these (world x)
+    thumb_max_x_m: float = 0.015
+    thumb_above_m: float = 0.045         # approach height above the pinch point
+    thumb_via_m: tuple[float, float, float] = (-0.03, 0.09, 0.085)  # high point the thumb swings in through
+    thumb_y_range_m: tuple[float, float] = (-0.02, 0.09)  # where the thumb can oppose (world y; IK-checked)
+    finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
+    finger_lift_m: float = 0.01          # ... and up
+    thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
     # --- force / speed
     lead_rad: float = 0.35               # max leader-follower lead per joint during pulls (hard)
     soft_lead_scale: float = 0.45        # soft objects: lead and squeeze scaled by this
     soft_time_scale: float = 1.4         # soft objects: pull segment durations scaled by this
-    soft_grasp_scale: float = 1.0        # soft objects: grasp squeeze scaled by this. Paper: weak force for the
-                                         # DRAG, but "firmly grasped by all fingers" (sponge 3/5 -> 4/5 at 1.0 vs 0.45)
+    soft_grasp_scale: float = 1.6        # soft objects: grasp squeeze scaled by this. Paper: weak force for the
+                                         # DRAG, but "firmly grasped by all fingers"; a soft object yields, so it needs
+                                         # a deeper overshoot (pinch: sponge + bag 90° 6/10 at 1.0, see #6 note)
     palm_pose_is_inertial: bool = False  # observation palm_pose is the palm's COM frame (see report)
 
     def validate(self) -> None:
         for name in ("touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks", "lower_ticks",
-                     "drag_ticks", "release_ticks", "grasp_close_ticks"):
+                     "drag_ticks", "release_ticks", "thumb_above_ticks", "thumb_lower_ticks", "squeeze_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.max_align_pulls < 0 or self.drag_pulls < 0:
@@ -174,6 +197,9 @@ class ScriptedDemonstrator:
         self.drag_pulls_done = 0
         self.log: list[tuple[int, str, str]] = []  # (tick, phase, note): what the human decided
         self._q_rest: np.ndarray | None = None
+        self._final_pull_planned = False
+        self._push_due = False
+        self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
         self._last_cmd: np.ndarray | None = None
 
     def act(self, obs: Observation) -> np.ndarray:
@@ -192,7 +218,8 @@ class ScriptedDemonstrator:
         lead = seg.lead_rad * (self.config.soft_lead_scale if self.soft else 1.0)
         cmd = q + np.clip(target - q, -lead, lead)
         if seg.squeeze is not None:
-            cmd = target + seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
+            ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
+            cmd = target + ramp * seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
         cmd = self.spec.clip_joints(cmd)
         self._last_cmd = cmd
         self.tick += 1
@@ -229,9 +256,23 @@ class ScriptedDemonstrator:
             pts = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * h
         return self.obj_pose[:3] + pts @ R.T
 
+    def _pull_height(self, h_m: float | None = None) -> float:
+        """Height (m above the table) for a tip pulling or pinching the object: ``h_m`` (default
+        ``hook_height_m``), but at most ``pull_height_frac`` of the object's height, so low objects
+        are held below their top, not over it."""
+        c = self.config
+        h = c.hook_height_m if h_m is None else h_m
+        return min(h, c.pull_height_frac * max(self._top_z() - self.table_z, 1e-3))
+
     def _top_z(self) -> float:
         pts = self._footprint()
         return float(pts[:, 2].max())
+
+    def near_face_x(self, y: float, band_m: float = 0.008) -> float | None:
+        """World x of the object's near (-x) boundary along the line y = ``y`` (None: the line misses it)."""
+        pts = self._footprint()
+        sel = np.abs(pts[:, 1] - y) <= band_m
+        return float(pts[sel, 0].min()) if sel.any() else None
 
     def far_face_x(self, y: float, band_m: float = 0.008) -> float | None:
         """World x of the object's far (+x) boundary along the line y = ``y`` (None: the line misses it)."""
@@ -249,9 +290,25 @@ class ScriptedDemonstrator:
         return self.p_palm + self.R_palm @ self.kin.point(q, TIP_LINKS[finger])
 
     def ik(self, finger: str, p_world: np.ndarray, q0: np.ndarray) -> tuple[np.ndarray, float]:
-        """Joint config with ``finger``'s tip at ``p_world`` (others = q0) and the residual (m)."""
-        qq = self.kin.finger_ik(finger, self.to_palm(p_world), q0, self.spec, iters=40)
-        return qq, float(np.linalg.norm(self.tip_world(qq, finger) - np.asarray(p_world)))
+        """Joint config with ``finger``'s tip at ``p_world`` (others = q0) and the residual (m).
+
+        The thumb's IK has local minima from its swung-out start pose: when the given seed does not
+        reach, two swung-in seeds are tried and the best solution is kept."""
+        seeds = [np.asarray(q0, dtype=np.float64)]
+        if finger == "thumb":
+            for th in THUMB_IK_SEEDS:
+                qs = seeds[0].copy()
+                qs[12:16] = th
+                seeds.append(self.spec.clip_joints(qs))
+        best: tuple[np.ndarray, float] | None = None
+        for q_seed in seeds:
+            qq = self.kin.finger_ik(finger, self.to_palm(p_world), q_seed, self.spec, iters=40)
+            err = float(np.linalg.norm(self.tip_world(qq, finger) - np.asarray(p_world)))
+            if best is None or err < best[1] - 1e-4:
+                best = (qq, err)
+            if best[1] <= self.config.max_reach_error_m:
+                break
+        return best
 
     def _straight(self, q: np.ndarray) -> np.ndarray:
         """Fingers straight and slightly raised (above every object), thumb where it is."""
@@ -292,31 +349,61 @@ class ScriptedDemonstrator:
                     qt[list(FINGER_JOINTS[f][1:])] = c.touch_finger_rad
                 t = self._add(t, c.touch_lower_ticks, self._q_rest, qt, "touch", lead=c.touch_lead_rad)
                 t = self._add(t, c.touch_hold_ticks, qt, qt, "touch-hold", lead=c.touch_lead_rad)
-                if c.thumb_wall_during_drag:
-                    self._q_rest[12:16] = c.thumb_pre_rad  # the thumb swings in (tip high) while the fingers lift
                 self._add(t, c.touch_lift_ticks, qt, self._q_rest, "lift", lead=1.0)
                 return
-            self.phase = "align" if self.long else "drag"
+            self.phase = "thumb"
             self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
-        if t >= c.grasp_deadline_tick and self.phase in ("align", "drag"):
-            self._note(t, "grasp deadline")
-            self.phase = "grasp"
-        if self.phase == "align":
+        if self.phase == "thumb" and (not self.long or abs(self.yaw - 90.0) <= c.thumb_in_deg
+                                      or self.align_pulls >= c.max_align_pulls):
+            self._plan_thumb_stop(t, last)
+            self.phase = "align" if self.long else "drag"
+            return
+        if (self.phase == "thumb" and self.align_pulls == 0 and c.near_end_stop_deg > 0
+                and self.yaw - 90.0 >= c.near_end_stop_deg):
+            # the near end lies on the thumb's (+y) side: the thumb waits behind it from the start, so
+            # the far-end pulls turn the object about that end and cannot sweep it under the palm
+            self._plan_thumb_stop(t, last, near_end=True)
+            self.phase = "align"
+            return
+        if t >= c.grasp_deadline_tick and self.phase in ("thumb", "align", "drag") and not self._final_pull_planned:
+            self._note(t, "grasp deadline: final hooking pull")
+            self.drag_pulls_done = max(self.drag_pulls_done, c.drag_pulls - 1)
+            if self.phase == "thumb":
+                self._plan_thumb_stop(t, last)
+                self.phase = "drag"
+                return
+            self.phase = "drag"
+        if self.phase in ("align", "thumb"):
             err = self.yaw - 90.0
             if abs(err) <= c.align_tol_deg or self.align_pulls >= c.max_align_pulls:
                 self._note(t, f"aligned at yaw {self.yaw:.1f}° after {self.align_pulls} pulls")
+                if self.phase == "thumb":
+                    self._plan_thumb_stop(t, last)
+                    self.phase = "drag"
+                    return
                 self.phase = "drag"
             else:
-                pref = "middle" if abs(err) < c.middle_band_deg else ("index" if err < 0 else "ring")
-                if self._plan_pull(t, last, self._finger_order(pref), c.align_pull_length_m):
+                if self._push_due:
+                    self._push_due = False
+                    if self._plan_thumb_push(t, last):
+                        return
+                if self._plan_align_pull(t, last):
                     self.align_pulls += 1
+                    self._push_due = c.thumb_assist_m > 0
                     return
                 self._note(t, "no finger reaches behind the far face; dragging")
+                if self.phase == "thumb":
+                    self._plan_thumb_stop(t, last)
+                    self.phase = "drag"
+                    return
                 self.phase = "drag"
         if self.phase == "drag":
-            final = self.drag_pulls_done == c.drag_pulls - 1
-            if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, None, final=final):
+            final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop()
+            if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
+                self._final_pull_planned = final
+                if final:
+                    self.phase = "grasp"
                 return
             self.phase = "grasp"
         if self.phase == "grasp":
@@ -326,10 +413,6 @@ class ScriptedDemonstrator:
         # hold: keep the last segment (squeeze) forever
         s = self.segments[-1]
         self.segments.append(_Segment(t, t + 10_000, s.q1, s.q1, s.lead_rad, "hold", s.squeeze))
-
-    @staticmethod
-    def _finger_order(pref: str) -> tuple[str, ...]:
-        return {"index": ("index", "middle"), "ring": ("ring", "middle"), "middle": ("middle",)}[pref]
 
     def _hook(self, finger: str, q0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(q above the hook, q at the hook, hook point) for ``finger`` or None if not reachable."""
@@ -342,7 +425,7 @@ class ScriptedDemonstrator:
             xf = self.far_face_x(y)
             if xf is None:
                 continue
-            hook = np.array([xf + c.hook_clearance_m, y, self.table_z + c.hook_height_m])
+            hook = np.array([xf + c.hook_clearance_m, y, self.table_z + self._pull_height()])
             q_hook, err = self.ik(finger, hook, q0)
             if err > c.max_reach_error_m:
                 continue
@@ -351,48 +434,154 @@ class ScriptedDemonstrator:
             return q_above, q_hook, hook
         return None
 
-    def _plan_pull(self, t: int, q_from: np.ndarray, fingers: tuple[str, ...], length_m: float | None,
-                   final: bool = False) -> bool:
-        c = self.config
+    def _rest_with_thumb(self, q_from: np.ndarray) -> np.ndarray:
         q_rest = self._q_rest.copy()
-        q_rest[12:16] = c.thumb_wall_rad if c.thumb_wall_during_drag else q_from[12:16]
+        q_rest[12:16] = q_from[12:16]  # the thumb stays where it is (out of the way, or the backstop)
+        return q_rest
+
+    def _plan_pull(self, t: int, q_from: np.ndarray, fingers: tuple[str, ...], final: bool = False) -> bool:
+        """A drag pull: ``fingers`` hook behind the far face and pull along -x until the near face reaches
+        the stop (the waiting thumb)."""
+        c = self.config
+        q_rest = self._rest_with_thumb(q_from)
         hooks = {}
+        near = float(self._footprint()[:, 0].min())
         for f in fingers:
             h = self._hook(f, q_rest)
             if h is not None:
-                hooks[f] = h
-                if length_m is not None:
-                    break  # an alignment pull uses one finger
+                qa, qh, hook = h
+                end = hook.copy()
+                end[0] = max(c.drag_end_x_m, hook[0] - max(0.0, near - self._stop_face_x()))
+                hooks[f] = (qa, qh, hook, end)
         if not hooks:
             return False
+        self._note(t, f"pull with {'+'.join(hooks)} at yaw {self.yaw:.1f}°")
+        self._schedule_pull(t, q_from, q_rest, hooks, final)
+        return True
+
+    def _plan_align_pull(self, t: int, q_from: np.ndarray) -> bool:
+        """An alignment pull: one finger hooks the far long face as near its far end as it can reach
+        and pulls perpendicular to the object's axis (toward the palm side): a torque that turns the
+        axis toward 90°. The finger with the longest lever wins; ties go to the paper's choice
+        (index for yaw < 90°, ring ("little") for yaw > 90°, else middle)."""
+        c = self.config
+        q_rest = self._rest_with_thumb(q_from)
+        e, n = self._axes()
+        err = self.yaw - 90.0
+        pref = "middle" if abs(err) < c.middle_band_deg else ("index" if err < 0 else "ring")
+        best = None
+        for f in (pref,) + tuple(x for x in FINGERS if x != pref):
+            for frac in np.linspace(0.95, 0.25, 8):
+                contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
+                hook = contact + n * c.hook_clearance_m
+                hook[2] = self.table_z + self._pull_height()
+                q_hook, res = self.ik(f, hook, q_rest)
+                if res <= c.max_reach_error_m:
+                    if best is None or frac > best[0] + 1e-9:
+                        best = (frac, f, hook, q_hook)
+                    break
+        if best is None:
+            return False
+        frac, f, hook, q_hook = best
+        above = hook + np.array([0.0, 0.0, max(c.approach_height_m, self._top_z() - hook[2] + 0.012)])
+        q_above, _ = self.ik(f, above, q_rest)
+        d = -n
+        if self._stop is not None:  # turning about the near end on the thumb: pull straight in (no lateral drift)
+            d = (1.0 - c.stopped_pull_x) * d + c.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
+        end = hook + d / max(np.linalg.norm(d), 1e-9) * c.align_pull_length_m
+        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length)")
+        self._schedule_pull(t, q_from, q_rest, {f: (q_above, q_hook, hook, end)}, False)
+        return True
+
+    def _axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(e, n): the object's long axis toward its far (+x) end and the outward normal of its far long
+        face, both horizontal unit vectors (3,) in the world."""
+        e = quat_to_matrix(self.obj_pose[3:])[:, 0].copy()
+        e[2] = 0.0
+        e /= max(np.linalg.norm(e), 1e-9)
+        if e[0] < 0:
+            e = -e
+        n = np.array([e[1], -e[0], 0.0])
+        return e, (-n if n[0] < 0 else n)
+
+    def _plan_thumb_push(self, t: int, q_from: np.ndarray) -> bool:
+        """After an alignment pull: the thumb pushes the near long face, between the centre and the near
+        end, outward along n. A far-end pull turns the object about its near end and so sweeps it
+        toward the palm; this push moves it back out and turns it the same way (a couple over the
+        two steps). Only where the thumb reaches."""
+        c = self.config
+        q_rest = self._rest_with_thumb(q_from)
+        e, n = self._axes()
+        push = self._thumb_assist(e, n, q_rest)
+        if push is None:
+            return False
+        self._note(t, f"thumb pushes the near face out at yaw {self.yaw:.1f}°")
+        self._schedule_pull(t, q_from, q_rest, {"thumb": push}, False)
+        return True
+
+    def _thumb_assist(self, e: np.ndarray, n: np.ndarray, q_rest: np.ndarray):
+        """(q above, q at the near face, point, end point) of a thumb push along n, or None."""
+        c = self.config
+        # the right thumb comes in from +y: where the near end lies on that side (yaw > 90°) its links
+        # knock the end face, so it pushes at the centre (drift compensation only)
+        lo, hi = c.thumb_assist_lever if e[1] > 0 else c.thumb_assist_lever_thumb_side
+        for frac in np.linspace(hi, lo, 5):
+            contact = self.obj_pose[:3] - n * self.size[1] / 2 - e * frac * self.size[0] / 2
+            hook = contact - n * (c.thumb_gap_m + 0.008)
+            hook[2] = self.table_z + self._pull_height(c.thumb_heights_m[0])
+            q_hook, res = self.ik("thumb", hook, q_rest)
+            if res > c.max_reach_error_m:
+                continue
+            above = hook + np.array([0.0, 0.0, max(c.thumb_above_m, self._top_z() - hook[2] + 0.015)])
+            q_above, _ = self.ik("thumb", above, q_hook)
+            return q_above, q_hook, hook, hook + n * c.thumb_assist_m
+        return None
+
+    def _schedule_pull(self, t: int, q_from: np.ndarray, q_rest: np.ndarray, hooks: dict, final: bool) -> None:
+        """reach above the hooks -> lower onto them -> pull each tip straight to its end point (IK
+        waypoints) -> lift and straighten (unless ``final``: the grasp starts from the hooked pose)."""
+        c = self.config
         q_above, q_hook = q_rest.copy(), q_rest.copy()
-        for f, (qa, qh, _) in hooks.items():
+        for f, (qa, qh, _, _) in hooks.items():
             idx = list(FINGER_JOINTS[f])
             q_above[idx], q_hook[idx] = qa[idx], qh[idx]
-        # drag waypoints (IK chain, seeded with the previous one)
         n_way = 4
         ways = []
         qw = q_hook.copy()
         for k in range(1, n_way + 1):
-            for f, (_, _, hook) in hooks.items():
-                near = float(self._footprint()[:, 0].min())
-                x_end = max(c.drag_end_x_m, hook[0] - max(0.0, near - c.object_stop_x_m))
-                if length_m is not None:
-                    x_end = max(x_end, hook[0] - length_m)
-                p = hook.copy()
-                p[0] = hook[0] + (x_end - hook[0]) * k / n_way
-                qf, _ = self.ik(f, p, qw)
+            for f, (_, _, hook, end) in hooks.items():
+                qf, _ = self.ik(f, hook + (end - hook) * k / n_way, qw)
                 idx = list(FINGER_JOINTS[f])
                 qw[idx] = qf[idx]
             ways.append(qw.copy())
         q_up = qw.copy()
         for f in hooks:
-            p = self.tip_world(qw, f) + np.array([0.0, 0.0, 0.03])
-            qf, _ = self.ik(f, p, qw)
+            qf, _ = self.ik(f, self.tip_world(qw, f) + np.array([0.0, 0.0, 0.03]), qw)
             idx = list(FINGER_JOINTS[f])
             q_up[idx] = qf[idx]
-        self._note(t, f"pull with {'+'.join(hooks)} at yaw {self.yaw:.1f}°")
-        t = self._add(t, self._ticks(c.reach_ticks), q_from, q_above, "reach", lead=1.0)
+        # reach along straight tip lines (IK waypoints): a joint-space sweep from the straight finger
+        # arcs down through the object's far side and knocks it
+        n_reach = 4
+        reach = []
+        qr = np.array(q_from, dtype=np.float64)
+        for f in hooks:  # fingers not in the pull go straight (joint space: they stay high)
+            idx = list(FINGER_JOINTS[f])
+            qr[idx] = q_from[idx]
+        starts = {f: self.tip_world(q_from, f) for f in hooks}
+        goals = {f: self.tip_world(q_above, f) for f in hooks}
+        for k in range(1, n_reach + 1):
+            qk = q_from + (q_rest - q_from) * k / n_reach  # the other fingers relax to the rest pose
+            for f in hooks:
+                qf, _ = self.ik(f, starts[f] + (goals[f] - starts[f]) * k / n_reach, qr)
+                idx = list(FINGER_JOINTS[f])
+                qr[idx] = qf[idx]
+                qk[idx] = qf[idx]
+            reach.append(qk)
+        reach[-1] = q_above
+        prev = np.array(q_from, dtype=np.float64)
+        for k, w in enumerate(reach):
+            t = self._add(t, self._ticks(c.reach_ticks / n_reach), prev, w, "reach", lead=1.0)
+            prev = w
         t = self._add(t, self._ticks(c.lower_ticks), q_above, q_hook, "lower", lead=0.2)
         prev = q_hook
         for w in ways:
@@ -400,30 +589,89 @@ class ScriptedDemonstrator:
             prev = w
         self._pull_fingers = tuple(hooks)
         if final:
-            return True  # the grasp starts from the hooked pose
+            return
         t = self._add(t, self._ticks(c.release_ticks // 2), prev, q_up, "release", lead=1.0)
         self._add(t, self._ticks(c.release_ticks - c.release_ticks // 2), q_up, q_rest, "straighten", lead=1.0)
-        return True
+
+    def _at_stop(self) -> bool:
+        """The near face is already within ``drag_skip_m`` of where a drag would bring it (the thumb)."""
+        if self._stop is None:
+            return False
+        near = self.near_face_x(float(self._stop[1]))
+        return near is not None and near - self._stop_face_x() <= self.config.drag_skip_m
+
+    def _stop_face_x(self) -> float:
+        """World x where a drag pull should bring the object's near face (against the thumb when it waits)."""
+        if self._stop is None:
+            return self.config.object_stop_x_m
+        return float(self._stop[0] + self.config.thumb_gap_m - self.config.thumb_contact_m)
+
+    def _thumb_spot(self, q: np.ndarray, near_end: bool = False) -> tuple[np.ndarray, float, float]:
+        """Where the thumb tip waits behind the near face: (point (3,) world m, near-face x, IK residual m).
+
+        Candidates: lines y near the object's centre (nearest first) inside ``thumb_y_range_m`` and the
+        heights ``thumb_heights_m``; the first the thumb reaches (IK residual <= max_reach_error_m)
+        ``thumb_gap_m`` behind the near face wins. Without one, the reachable point nearest to the
+        centre line is used (clipped to ``thumb_min_x_m`` .. ``thumb_max_x_m``).
+        """
+        c = self.config
+        y0 = float(self.obj_pose[1])
+        if near_end:  # the line through the object's nearest (-x) point
+            pts = self._footprint()
+            y0 = float(pts[np.argmin(pts[:, 0]), 1])
+        ys = sorted({float(np.clip(y0 + d, *c.thumb_y_range_m)) for d in np.arange(-0.06, 0.061, 0.02)},
+                    key=lambda y: (abs(y - y0), -y))
+        for y in ys:
+            near = self.near_face_x(y)
+            if near is None:
+                continue
+            for h in c.thumb_heights_m:
+                h = self._pull_height(h)
+                p = np.array([min(near - c.thumb_gap_m, c.thumb_max_x_m), y, self.table_z + h])
+                _, res = self.ik("thumb", p, q)
+                if res <= c.max_reach_error_m:
+                    return p, near, res
+        y = float(np.clip(y0, *c.thumb_y_range_m))
+        near = self.near_face_x(y)
+        near = float(self._footprint()[:, 0].min()) if near is None else near
+        x = float(np.clip(near - c.thumb_gap_m, c.thumb_min_x_m, c.thumb_max_x_m))
+        p = np.array([x, y, self.table_z + self._pull_height(c.thumb_heights_m[0])])
+        _, res = self.ik("thumb", p, q)
+        return p, near, res
+
+    def _plan_thumb_stop(self, t: int, q_from: np.ndarray, near_end: bool = False) -> None:
+        """Swing the thumb in high (clear of the object) and lower it just behind the near face: a
+        backstop the drag pulls the object against, and the pinch's opposing digit."""
+        c = self.config
+        q = np.array(q_from, dtype=np.float64)
+        stop, near, _ = self._thumb_spot(q, near_end)
+        above = stop + np.array([0.0, 0.0, c.thumb_above_m])
+        q_via, _ = self.ik("thumb", np.asarray(c.thumb_via_m, dtype=np.float64), q)
+        q_above, _ = self.ik("thumb", above, q_via)
+        q_stop, err = self.ik("thumb", stop, q_above)
+        self._stop, self._q_thumb_stop = stop, q_stop[12:16].copy()
+        self._note(t, f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m, "
+                      f"IK residual {1e3 * err:.1f} mm")
+        n = self._ticks(c.thumb_above_ticks)
+        t = self._add(t, n // 2, q, q_via, "thumb-up", lead=1.0)
+        t = self._add(t, n - n // 2, q_via, q_above, "thumb-in", lead=1.0)
+        self._add(t, self._ticks(c.thumb_lower_ticks), q_above, q_stop, "thumb-down", lead=0.3)
 
     def _plan_grasp(self, t: int, q_from: np.ndarray) -> None:
-        """Curl the fingers from where they are toward the palm/thumb and squeeze (leader overshoot)."""
+        """Pinch: the fingers stay hooked behind the far face and the thumb waits behind the near face;
+        both squeeze (leader targets past the faces: the PD law turns the overshoot into force)."""
         c = self.config
-        q1 = np.array(q_from, dtype=np.float64)
-        dx, dz = c.grasp_tip_shift_m
-        for f in FINGERS:
-            p = self.tip_world(q_from, f) + np.array([dx, 0.0, dz])
-            qf, _ = self.ik(f, p, q_from)
-            idx = list(FINGER_JOINTS[f])
-            q1[idx] = qf[idx]
-        q1[12:16] = c.thumb_wall_rad
-        q1 = self.spec.clip_joints(q1)
+        q = np.array(q_from, dtype=np.float64)
         sq = np.zeros(16)
-        for f in FINGERS:
-            sq[list(FINGER_JOINTS[f][1:])] = c.grasp_squeeze_rad
-        sq[12:16] = c.grasp_thumb_squeeze_rad
-        self._note(t, f"grasp at yaw {self.yaw:.1f}°, object x {self.obj_pose[0]:.3f} m")
-        qa = q1.copy()
-        qa[12:16] = c.thumb_pre_rad if not c.thumb_wall_during_drag else c.thumb_wall_rad
-        t = self._add(t, self._ticks(c.grasp_close_ticks), q_from, qa, "close", lead=0.3)
-        t = self._add(t, self._ticks(c.thumb_close_ticks), qa, q1, "thumb", lead=0.3)
-        self._add(t, 10_000, q1, q1, "hold", squeeze=sq)
+        for f in FINGERS:  # overshoot of each hooked tip toward the palm and up
+            tip = self.tip_world(q, f)
+            qf, _ = self.ik(f, tip + np.array([-c.finger_squeeze_m, 0.0, c.finger_lift_m]), q)
+            idx = list(FINGER_JOINTS[f])
+            sq[idx] = qf[idx] - q[idx]
+        if self._stop is not None:
+            q_in, _ = self.ik("thumb", self._stop + np.array([c.thumb_squeeze_m, 0.0, 0.0]), q)
+            sq[12:16] = q_in[12:16] - q[12:16]
+        self._note(t, f"pinch at yaw {self.yaw:.1f}°, object x {self.obj_pose[0]:.3f} m, "
+                      f"near face {float(self._footprint()[:, 0].min()):.3f} m")
+        t = self._add(t, self._ticks(c.squeeze_ticks), q, q, "squeeze", squeeze=sq)
+        self._add(t, 10_000, q, q, "hold", squeeze=sq)

@@ -5,7 +5,7 @@ z = outward normal, with z = compressive normal load (>= 0) and (x, y) = the tan
 the object exerts on the skin (an object dragged along +shear_x gives +x).
 
 Models (all vectorised over taxels; the only Python loops run over contact points and contacted
-links/bodies):
+links/bodies). :class:`FieldParams` are read when the field is built:
 
 * **Rigid objects** - the engine's contact forces (``getContactPoints``: normal force and both
   lateral friction forces with their directions) are summed per hand link and distributed over
@@ -13,7 +13,9 @@ links/bodies):
   ``skin_stiffness_N_per_m``; the object surface (exact signed distance for sphere / box /
   cylinder / capsule / plane collision shapes, a paraboloid around the contact points
   otherwise) sinks into the skin by the depth at which the springs carry the engine's normal
-  force. Then a Gaussian skin-spread kernel (``spread_sigma_m``, column-normalised) smooths
+  force. The shapes are those of the link that carries them: the base, or for a body whose base
+  has none the one link that has (the table's lawn box is link 0, whose pose follows the
+  retracting joint). Then a Gaussian skin-spread kernel (``spread_sigma_m``, column-normalised) smooths
   the load over neighbouring taxels. Both steps conserve the force: the taxel normal loads of a
   link sum to the engine's normal force. A flat plate loads all taxels under it evenly; a
   sphere peaks under its pole and decays with distance.
@@ -24,10 +26,11 @@ links/bodies):
   (along its normal) displacement of the nodes near it. Force = indentation x series stiffness
   ``k_skin k_obj / (k_skin + k_obj)`` with ``k_obj = BodyRef.stiffness_N_per_m`` (per taxel).
 * **Shear** - stick-slip per taxel: a tangential spring (``shear_stiffness_N_per_m``) anchored
-  at first contact to the object's material point (rigid: in the body frame; soft: to the
-  nearest mesh node), plus (rigid) the distributed engine friction; the sum is limited to the
-  friction cone ``mu * normal`` and slipping re-anchors the spring. ``mu`` = object friction x
-  the skin link's lateral friction (Bullet's combination rule).
+  at first contact to the object's material point (rigid: in the body's field frame, i.e. the
+  frame of its collision shape; soft: to the nearest mesh node), plus (rigid) the distributed
+  engine friction; the sum is limited to the friction cone ``mu * normal`` and slipping re-anchors
+  the spring. ``mu`` = object friction x the skin link's lateral friction (Bullet's combination
+  rule).
 """
 from __future__ import annotations
 
@@ -98,18 +101,19 @@ class _Stick:
 
 
 class _RigidStick:
-    """A rigid body's row of the field's stacked stick-slip state: ``active`` (368,), ``anchor`` (368, 3) body m."""
+    """A rigid body's row of the field's stacked stick-slip state: ``active`` (368,) bool,
+    ``anchor`` (368, 3) m in the body's field frame (views)."""
 
     def __init__(self, field: "ContactField", row: int):
         self._field, self.row = field, row
 
     @property
     def active(self) -> np.ndarray:
-        return self._field._r_active[self.row]
+        return self._field._r_act[self.row, :self._field.n]
 
     @property
     def anchor(self) -> np.ndarray:
-        return self._field._r_anchor[self.row]
+        return self._field._r_anc[self.row, :, :self._field.n].T
 
 
 def _quat_rot(q) -> np.ndarray:
@@ -126,38 +130,137 @@ def quat_to_rot(q: np.ndarray) -> np.ndarray:
 
 
 def _rot_tuple(q) -> tuple[float, ...]:
-    """Row-major 3x3 rotation (9,) of one quaternion (x, y, z, w): :func:`quat_to_rot` in plain floats
-    (the hot path converts a few link poses per sample; same arithmetic, same result)."""
-    x, y, z, w = q
-    return (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y))
+    """Row-major 3x3 rotation (9,) of one quaternion (x, y, z, w) in plain floats (PyBullet's
+    ``getMatrixFromQuaternion``: double precision, three times cheaper than the Python formula of
+    :func:`quat_to_rot`; the hot path converts a few poses per sample)."""
+    return _matrix_from_quaternion(q)
 
 
-def _norm(v: np.ndarray) -> np.ndarray:
-    """Euclidean norm (...,) over the last axis."""
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
+_matrix_from_quaternion = p.getMatrixFromQuaternion
+
+
+def _qmul(a, b) -> tuple[float, float, float, float]:
+    """Quaternion product ``a b`` (x, y, z, w) in plain floats."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + bw * ax + ay * bz - az * by, aw * by + bw * ay + az * bx - ax * bz,
+            aw * bz + bw * az + ax * by - ay * bx, aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _compose(p1, q1, p2, q2) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Pose product (position (3,), quaternion xyzw) in double precision (PyBullet's
+    ``multiplyTransforms`` rounds to float32)."""
+    r = _rot_tuple(q1)
+    x, y, z = p2
+    return ((p1[0] + r[0] * x + r[1] * y + r[2] * z, p1[1] + r[3] * x + r[4] * y + r[5] * z,
+             p1[2] + r[6] * x + r[7] * y + r[8] * z), _qmul(q1, q2))
+
+
+def _invert(pos, q) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Inverse pose in double precision (PyBullet's ``invertTransform`` rounds to float32)."""
+    qi = (-q[0], -q[1], -q[2], q[3])
+    r = _rot_tuple(qi)
+    x, y, z = pos
+    return (-(r[0] * x + r[1] * y + r[2] * z), -(r[3] * x + r[4] * y + r[5] * z), -(r[6] * x + r[7] * y + r[8] * z)), qi
+
+
+def _norm(v: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Euclidean norm over ``axis`` (the coordinate axis, size 3 or 2)."""
+    if axis == -1:
+        return np.sqrt(np.einsum("...i,...i->...", v, v))
+    return np.sqrt(np.square(v).sum(axis=axis))
+
+
+def _orthonormal(frames: np.ndarray) -> np.ndarray:
+    """Taxel frames (n, 3, 3) (columns sx, sy, normal) made exactly orthonormal (the layout's are to
+    ~1e-6): the normal normalised, then sx and sy by Gram-Schmidt (directions kept)."""
+    nrm = frames[:, :, 2] / np.linalg.norm(frames[:, :, 2], axis=1, keepdims=True)
+    sx = frames[:, :, 0] - (frames[:, :, 0] * nrm).sum(1, keepdims=True) * nrm
+    sx /= np.linalg.norm(sx, axis=1, keepdims=True)
+    sy = frames[:, :, 1] - (frames[:, :, 1] * nrm).sum(1, keepdims=True) * nrm
+    sy -= (sy * sx).sum(1, keepdims=True) * sx
+    sy /= np.linalg.norm(sy, axis=1, keepdims=True)
+    return np.stack([sx, sy, nrm], axis=-1)
+
+
+def comp_of(v: np.ndarray, j: int, axis: int) -> np.ndarray:
+    """Coordinate ``j`` of points with their coordinates along ``axis`` (-1 or -2)."""
+    return v[..., j] if axis == -1 else v[..., j, :]
+
+
+ANALYTIC_GEOMS = frozenset((GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_CAPSULE, GEOM_PLANE))
+
+
+def sdf_geom(geom: int, dims: np.ndarray, pts: np.ndarray, axis: int = -1) -> np.ndarray | None:
+    """Signed distance (m, < 0 inside) of points given in the shape frame to a PyBullet collision
+    primitive; None if it has no exact distance (meshes).
+
+    ``pts``: points with their coordinates along ``axis``: (..., 3) with ``axis=-1``, or (K, 3, W) with
+    ``axis=-2`` (K shapes of one kind, W points each). ``dims``: PyBullet's collision dimensions (box:
+    full extents m; sphere: radius m; cylinder / capsule: height m, radius m; plane: normal), (D,) for
+    one shape or (K, D), one row per shape (``axis=-2`` only). Returns (...,) resp. (K, W) m.
+    """
+    d = np.asarray(dims, float)
+    per = d.ndim == 2  # one row of dims per shape (K, D)
+
+    def comp(j):  # coordinate j of every point: (...,) resp. (K, W)
+        return pts[..., j] if axis == -1 else pts[:, j, :]
+
+    def scal(j):  # dimension j, broadcastable against comp()
+        return d[:, j, None] if per else d[j]
+
+    def vec(a, b):  # dimensions a..b, broadcastable against pts along the coordinate axis
+        if axis == -1:
+            return d[a:b]
+        return d[:, a:b, None] if per else d[a:b, None]
+
+    if geom == GEOM_SPHERE:
+        return _norm(pts, axis) - scal(0)
+    if geom == GEOM_BOX:  # (plain ufuncs and one sum: the hot path right after a physics step)
+        q = np.abs(pts)
+        q -= 0.5 * vec(0, 3)
+        inside = np.maximum(np.maximum(comp_of(q, 0, axis), comp_of(q, 1, axis)), comp_of(q, 2, axis))
+        np.minimum(inside, 0.0, out=inside)
+        np.maximum(q, 0.0, out=q)
+        q *= q
+        out = q.sum(axis=axis)
+        np.sqrt(out, out=out)
+        out += inside
+        return out
+    if geom == GEOM_CYLINDER:
+        rad = np.sqrt(np.square(comp(0)) + np.square(comp(1))) - scal(1)
+        h = np.abs(comp(2)) - 0.5 * scal(0)
+        out = np.sqrt(np.square(np.maximum(rad, 0.0)) + np.square(np.maximum(h, 0.0)))
+        return out + np.minimum(np.maximum(rad, h), 0.0)
+    if geom == GEOM_CAPSULE:
+        z = comp(2)
+        dz = z - np.clip(z, -0.5 * scal(0), 0.5 * scal(0))
+        return np.sqrt(np.square(comp(0)) + np.square(comp(1)) + np.square(dz)) - scal(1)
+    if geom == GEOM_PLANE:
+        nrm = vec(0, 3)
+        nrm = nrm / np.maximum(_norm(nrm, axis)[..., None] if axis == -1 else _norm(nrm, -2)[:, None], 1e-12)
+        return pts @ nrm if axis == -1 else (pts * nrm).sum(axis=-2)
+    return None
+
+
+def _box_sdf(half: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Signed distance (K, W) m of points (K, 3, W) (box frames, coordinate-major) to K boxes of half
+    extents ``half`` (K, 3, 1) m: :func:`sdf_geom` for boxes, in the fewest plain array calls."""
+    q = np.abs(pts)
+    q -= half
+    inside = q.max(axis=1)
+    np.minimum(inside, 0.0, out=inside)
+    np.maximum(q, 0.0, out=q)
+    q *= q
+    out = q.sum(axis=1)
+    np.sqrt(out, out=out)
+    out += inside
+    return out
 
 
 def sdf_shape(shape: _Shape, pts: np.ndarray) -> np.ndarray | None:
-    """Signed distance (..., ) m (<0 inside) of (..., 3) points in the shape frame; None if not analytic."""
-    d = shape.dims
-    if shape.geom == GEOM_SPHERE:
-        return _norm(pts) - d[0]
-    if shape.geom == GEOM_BOX:
-        q = np.abs(pts) - d[:3] / 2.0
-        inside = np.minimum(np.maximum(np.maximum(q[..., 0], q[..., 1]), q[..., 2]), 0.0)
-        return _norm(np.maximum(q, 0.0)) + inside
-    if shape.geom == GEOM_CYLINDER:
-        q = np.stack([_norm(pts[..., :2]) - d[1], np.abs(pts[..., 2]) - d[0] / 2.0], axis=-1)
-        return _norm(np.maximum(q, 0.0)) + np.minimum(np.maximum(q[..., 0], q[..., 1]), 0.0)
-    if shape.geom == GEOM_CAPSULE:
-        z = np.clip(pts[..., 2], -d[0] / 2.0, d[0] / 2.0)
-        return _norm(pts - np.stack([0 * z, 0 * z, z], axis=-1)) - d[1]
-    if shape.geom == GEOM_PLANE:
-        nrm = d[:3] / max(np.linalg.norm(d[:3]), 1e-12)
-        return pts @ nrm
-    return None
+    """Signed distance (...,) m (< 0 inside) of (..., 3) points in the shape frame; None if not analytic."""
+    return sdf_geom(shape.geom, shape.dims, pts)
 
 
 def winkler_depth(gaps: np.ndarray, force: float, k: float) -> float:
@@ -181,56 +284,87 @@ def winkler_loads(gaps: np.ndarray, force: float, k: float) -> np.ndarray:
     return load * (force / s) if s > 0 else load
 
 
-def _seg_starts(seg: np.ndarray) -> np.ndarray:
-    """Start positions of the runs of equal values in a grouped (sorted) array."""
-    starts = np.ones(len(seg), bool)
-    starts[1:] = seg[1:] != seg[:-1]
-    return np.flatnonzero(starts)
+def shape_link(client_id: int, body_id: int) -> int:
+    """The link whose collision shapes are a rigid body's surface: the base (-1) if it has any, else the
+    one link that has (the table: a fixed invisible base and its lawn, link 0, on a prismatic joint);
+    -1 if none or several links carry shapes."""
+    if p.getCollisionShapeData(body_id, -1, physicsClientId=client_id):
+        return -1
+    carriers = [l for l in range(p.getNumJoints(body_id, physicsClientId=client_id))
+                if p.getCollisionShapeData(body_id, l, physicsClientId=client_id)]
+    return carriers[0] if len(carriers) == 1 else -1
 
 
-class _Segments(NamedTuple):
-    """The hand's contacts with the rigid bodies, summed per loaded (body, sensored link) segment.
+class _BodyGeom(NamedTuple):
+    """A rigid body's collision geometry as the field uses it.
 
-    ``key = body * L + slot`` (body: position in the rigid-body list, L sensored links); K loaded
-    segments (summed engine normal force > 0), ascending by key (body-major).
+    ``link``: the link whose collision shapes are the body's surface (-1: the base; a body whose base
+    has no shape uses the one link that has, e.g. the table's lawn, link 0 on a fixed base). The
+    body's *field frame* (SDF, stick-slip anchors) is that link's inertial frame moved by ``frame``
+    (position (3,) m, quaternion xyzw (4,)): the shape's own frame when the link carries exactly one
+    analytic shape, else None (identity). ``shapes``: the shapes in the field frame; ``analytic``:
+    every shape has an exact signed distance (else the paraboloid fallback is used).
+    """
+
+    link: int
+    frame: tuple | None
+    shapes: tuple[_Shape, ...]
+    analytic: bool
+
+
+class _Plan(NamedTuple):
+    """Static index data of one set of loaded (body, sensored link) segments (cached per set of
+    segment keys and rigid bodies; independent of the state).
+
+    ``key = body * L + slot`` (body: position in the rigid-body list, L sensored links); K segments,
+    ascending by key (body-major), laid out padded to the widest one (W taxels): row k, column w.
     """
 
     keys: tuple[int, ...]  # (K,) segment keys
-    Fn: np.ndarray  # (K,) N summed engine normal force
-    Fl_per_Fn: np.ndarray  # (K, 3) total engine force on the link (normal + both frictions, world) / Fn
-    n_c: np.ndarray  # (K, 3) unit mean contact normal, from the hand into the object
-    points: dict[int, list]  # key -> contact points on the hand (world m), for the paraboloid fallback
-
-
-class _Layout(NamedTuple):
-    """Static index data of one set of loaded segments (cached per set; independent of the state).
-
-    The K segments are laid out padded to the widest one (W taxels): row k, column w.
-    """
-
-    seg_links: list[int]  # (K,) pybullet link index of each segment (-1: palm)
-    seg_body: list[int]  # (K,) body position of each segment
-    local: np.ndarray  # (K, 3, 4 W) taxel position and frame (sx, sy, n) in its link frame, coordinate-major:
-    #                    local[k, j, 4 w + c] = coordinate j of column c (position, sx, sy, n); 0 on padding,
-    #                    so a padded entry has a zero normal and never faces an object
+    seg_links: tuple[int, ...]  # (K,) pybullet link index of each segment (-1: palm)
+    seg_body: tuple[int, ...]  # (K,) body position of each segment
+    child_links: list[int]  # distinct non-palm links of the segments, ascending (one getLinkStates)
+    has_palm: bool
+    bodies: tuple[int, ...]  # loaded body positions, ascending
+    geoms: dict[int, _BodyGeom]  # body position -> geometry
+    W: int
+    local4: np.ndarray  # (K, 4, 4 W) homogeneous taxel data in its link frame, column c W + w for column
+    #                     c = position (m), ks sx, ks sy (N/m: shear stiffness x shear axes), n of taxel w
+    #                     (row 3: 1 on positions, 0 on directions); padding: the link origin with zero
+    #                     directions (never faces an object, never sheared)
     valid: np.ndarray  # (K, W) bool, False on padding
-    gidx: np.ndarray  # (K, W) server taxel index (0 on padding)
-    gidx_valid: np.ndarray  # (V,) gidx[valid]
-    gidx3: np.ndarray  # (K, W) 3 gidx + 2: flat index of the normal (z) component in a (368, 3) array
-    distinct: bool  # no two segments share a link (then gidx_valid has no repeats)
-    kern: np.ndarray  # (K, W, W) per-segment skin-spread kernel (0 on padding)
-    friction: np.ndarray  # (K, W) lateral friction of the skin link (0 on padding)
-    body_ranges: list[tuple[int, int, int]]  # (body position, first segment, end segment)
-    bodies: frozenset[int]  # body positions with a loaded segment
-    m: np.ndarray  # (W,) 1..W (Winkler: number of loaded taxels)
+    gidx: np.ndarray  # (K, W) server taxel index (368 = a scratch slot on padding)
+    distinct: bool  # no two segments share a link (every taxel appears at most once)
+    gz: np.ndarray  # (K, W) flat index 3 gidx + 2 (the normal) into a (369, 3) output
+    gxy: np.ndarray  # (K, 2, W) flat index 3 gidx + axis (shear x, y) into a (369, 3) output
+    kern: np.ndarray  # (K, W, W) N/m per-segment skin-spread kernel x skin stiffness (0 on padding)
+    mu: np.ndarray  # (K, W) friction coefficient object x skin link (0 on padding)
+    inv_m: np.ndarray  # (W,) 1 / (1..W) (Winkler: one over the number of loaded taxels)
+    sdf: tuple  # (k0, k1, geom, dims (k1 - k0, D), box half extents (k1 - k0, 3, 1) m or None) runs of
+    #             segments with one analytic shape of one kind (dims per segment), or (k0, k1, -1, body
+    #             position, None) for a general body
+    rows: tuple[int, ...]  # stick-state rows of the loaded bodies
+    fidx: np.ndarray  # (K, W) flat index into the active state (B, 369)
+    fidx3: np.ndarray  # (K, 3, W) flat index into the anchor state (B, 3, 369)
 
 
-_LAYOUT_CACHE_MAX = 4096
+class _RigidSample(NamedTuple):
+    """One sample's rigid geometry and normal loads (see :meth:`ContactField._rigid_sample`)."""
+
+    plan: _Plan
+    a: np.ndarray  # (K, 35) per segment: world B (3, 6) row-major [link rotation | link origin - field
+    #                origin (m) | unit contact normal n_c into the object | total engine force F /
+    #                (Fn ks) (1/(N/m))], then (5, 3) row-major [field <- world rotation; n_c; F / (Fn ks)],
+    #                Fn N, Fn / skin stiffness m
+    vb: np.ndarray  # (K, 2, 3) n_c and F / (Fn ks) in each segment's field frame
+    X: np.ndarray  # (K, 5, 4 W) laid out as local4: rows 0-2 taxel positions (m) and (scaled) frames in
+    #                the field frame; row 3: n_c . column and row 4: F / (Fn ks) . column in the link
+    #                frame (the facing cosine on the normals, the engine friction / Fn along ks sx, ks sy)
+    fnk: np.ndarray  # (K, W) N normal loads after the skin spread (0 on padding)
 
 
-def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Dot products (...,) over the last axis of two (..., 3) arrays."""
-    return np.einsum("...i,...i->...", a, b)
+_PLAN_CACHE_MAX = 512
+_ROW_PAD = 1  # a scratch taxel slot (index 368) behind every state row and output: padding writes land there
 
 
 class ContactField:
@@ -240,9 +374,16 @@ class ContactField:
     ``(368, 3) float64`` N per taxel (x, y shear; z normal) in server order.
 
     Per sample, all rigid bodies share one pass: one ``getContactPoints`` query summed per (body,
-    link) segment, link poses only for the links that carry load, one Winkler solve over every
-    loaded segment (padded ``(K, W)`` arrays whose index data is cached per set of segments) and one
-    vectorised stick-slip update over every (taxel, body) pair in contact.
+    link) segment (plain Python: a few points); the poses of the links that carry load and of each
+    loaded body's field frame gathered in plain floats; two small matmuls put every loaded taxel
+    (position and frame) into its body's field frame and give, on the way, each taxel's facing cosine
+    and the engine friction along its shear axes; one signed-distance call per run of bodies of one
+    shape kind (boxes: the object's and the table's together); one Winkler solve over every loaded
+    segment and one stick-slip update over the padded ``(K, W)`` arrays (anchors stay in the field
+    frames, the state is gathered and written back by cached flat indices). The static index data is
+    cached per set of segments (:class:`_Plan`). Right after a physics step every array call costs a
+    few microseconds, so the pass is written as few, plain calls (no per-taxel Python, no einsum on
+    the hot path).
     """
 
     def __init__(self, client_id: int, hand_id: int, link_index: dict[str, int], spec: HandSpec,
@@ -257,7 +398,7 @@ class ContactField:
         self.taxel_slot = np.array([self._slot[link_index[str(s)]] for s in lay.link])  # (368,)
         self.link_taxels = {int(l): np.flatnonzero(self.taxel_slot == k) for k, l in enumerate(self.links)}
         self.pos_local = lay.pos_m.copy()
-        self.frames_local = lay.frames  # (368, 3, 3) columns sx, sy, n
+        self.frames_local = _orthonormal(lay.frames)  # (368, 3, 3) columns sx, sy, n
         self.link_friction = {int(l): p.getDynamicsInfo(hand_id, int(l), physicsClientId=client_id)[1]
                               for l in self.links}
         self.taxel_friction = np.array([self.link_friction[int(self.links[s])] for s in self.taxel_slot])
@@ -268,10 +409,10 @@ class ContactField:
             g = np.exp(-d2 / (2 * self.params.spread_sigma_m ** 2))
             g[g < 1e-6] = 0.0
             self.spread[l] = g / g.sum(axis=0, keepdims=True)
-        self._shapes: dict[int, list[_Shape]] = {}
+        self._shapes: dict[int, _BodyGeom] = {}
         self._soft_rest: dict[int, _SoftRest] = {}
         self._stick: dict[int, _Stick | _RigidStick] = {}  # per body (rigid: views of the stacked state)
-        self._palm_inertial = p.invertTransform(*p.getDynamicsInfo(hand_id, -1, physicsClientId=client_id)[3:5])
+        self._palm_inertial = _invert(*p.getDynamicsInfo(hand_id, -1, physicsClientId=client_id)[3:5])
         self.last_world: tuple[np.ndarray, np.ndarray] | None = None
         self._local_stack = np.ascontiguousarray(
             np.concatenate([self.pos_local[:, :, None], self.frames_local], axis=2))  # (368, 3, 4)
@@ -281,8 +422,17 @@ class ContactField:
         lut[self.links + 1] = np.arange(len(self.links))
         self._slot_lut = lut.tolist()
         self._slot_idx = [self.link_taxels[int(l)] for l in self.links]  # taxels of each slot
-        self._layouts: dict[tuple[int, ...], _Layout] = {}
-        self._mu_cache: dict[tuple, np.ndarray] = {}
+        # per slot, for the plans: its taxels, its (4, 4, n) homogeneous local block (see _Plan.local4;
+        # the shear axes scaled by the shear stiffness), its kernel x skin stiffness, its skin friction
+        self._slot_data = []
+        for s, idx in enumerate(self._slot_idx):
+            blk = np.zeros((4, 4, len(idx)))
+            blk[:3] = self._local_stack[idx].transpose(1, 2, 0)
+            blk[:3, 1:3] *= self.params.shear_stiffness_N_per_m
+            blk[3, 0] = 1.0
+            self._slot_data.append((idx, blk, self.spread[int(self.links[s])] * self.params.skin_stiffness_N_per_m,
+                                    self.taxel_friction[idx]))
+        self._plans: dict[tuple, dict[tuple[int, ...], _Plan]] = {}  # rigid bodies -> segment keys -> plan
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -291,10 +441,12 @@ class ContactField:
         self._soft_rest.clear()
         self._stick.clear()
         self._shapes.clear()
-        self._mu_cache.clear()
+        self._plans.clear()  # they hold the stick-state rows
+        # the last bodies: (tuple, rigid, soft, their plans, body id -> position in rigid)
+        self._split: tuple | None = None
         self._r_rows: dict[int, int] = {}  # rigid body id -> row of the stacked stick-slip state
-        self._r_active = np.zeros((4, self.n), bool)  # (B, 368) spring engaged
-        self._r_anchor = np.zeros((4, self.n, 3))  # (B, 368, 3) anchor, body frame m
+        self._r_act = np.zeros((4, self.n + _ROW_PAD), bool)  # (B, 369) spring engaged (column 368: scratch)
+        self._r_anc = np.zeros((4, 3, self.n + _ROW_PAD))  # (B, 3, 369) anchor, field frame m (coordinate-major)
         self._r_engaged: set[int] = set()  # rows that may have an engaged spring
 
     def capture_soft_rest(self, body_id: int) -> None:
@@ -312,12 +464,16 @@ class ContactField:
             states = p.getLinkStates(self.hand, child, computeForwardKinematics=1, physicsClientId=self.cid)
             for l, st in zip(child, states):
                 pose[l] = st[4] + _rot_tuple(st[5])
-        if len(pose) < len(set(links)):  # the palm: its URDF frame from the base (inertial) pose
-            bp, bo = p.getBasePositionAndOrientation(self.hand, physicsClientId=self.cid)
-            lp, lo = p.multiplyTransforms(bp, bo, *self._palm_inertial)
+        if len(pose) < len(set(links)):  # the palm
+            lp, lo = self._palm_pose()
             pose[-1] = tuple(lp) + _rot_tuple(lo)
         a = np.array([pose[l] for l in links])
         return a[:, :3], a[:, 3:].reshape(-1, 3, 3)
+
+    def _palm_pose(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """World pose (position (3,) m, quaternion xyzw) of the palm's URDF frame, from the base (inertial) pose."""
+        bp, bo = p.getBasePositionAndOrientation(self.hand, physicsClientId=self.cid)
+        return _compose(bp, bo, *self._palm_inertial)
 
     def taxel_world(self) -> tuple[np.ndarray, np.ndarray]:
         """World taxel positions (368, 3) m and frames (368, 3, 3) (columns sx, sy, n); also in ``last_world``."""
@@ -328,25 +484,62 @@ class ContactField:
         self.last_world = (P, Fr)
         return P, Fr
 
+    def _geom(self, body_id: int) -> _BodyGeom:
+        """The body's :class:`_BodyGeom` (cached until :meth:`reset`): its shapes are read from the link
+        that carries them (the base, or else the only link with collision shapes)."""
+        g = self._shapes.get(body_id)
+        if g is not None:
+            return g
+        link = shape_link(self.cid, body_id)
+        data = p.getCollisionShapeData(body_id, link, physicsClientId=self.cid)
+        shapes = self._raw_shapes(data)
+        analytic = bool(shapes) and all(s.geom in ANALYTIC_GEOMS for s in shapes)
+        frame = None
+        if analytic and len(shapes) == 1 and not shapes[0].at_com:  # the field frame = the shape frame
+            frame = (tuple(map(float, data[0][5])), tuple(map(float, data[0][6])))
+            shapes = [_Shape(shapes[0].geom, shapes[0].dims, np.zeros(3), np.eye(3), True)]
+        g = self._shapes[body_id] = _BodyGeom(link, frame, tuple(shapes), analytic)
+        return g
+
+    @staticmethod
+    def _raw_shapes(data) -> list[_Shape]:
+        """``getCollisionShapeData`` entries -> shapes in their link's inertial frame."""
+        out = []
+        for s in data:
+            pos, rot = np.array(s[5], float), _quat_rot(s[6])
+            out.append(_Shape(int(s[2]), np.array(s[3], float), pos, rot,
+                              bool(not pos.any() and np.array_equal(rot, np.eye(3)))))
+        return out
+
     def _shapes_of(self, body_id: int) -> list[_Shape]:
-        if body_id not in self._shapes:
-            out = []
-            for s in p.getCollisionShapeData(body_id, -1, physicsClientId=self.cid):
-                pos, rot = np.array(s[5], float), _quat_rot(s[6])
-                out.append(_Shape(int(s[2]), np.array(s[3], float), pos, rot,
-                                  bool(not pos.any() and np.array_equal(rot, np.eye(3)))))
-            self._shapes[body_id] = out
-        return self._shapes[body_id]
+        """The body's collision shapes in the inertial frame of the link that carries them (see
+        :meth:`_geom`; the table's box is on its link 0); empty if none is found."""
+        g = self._geom(body_id)
+        if g.frame is None:
+            return list(g.shapes)
+        s = g.shapes[0]
+        pos, orn = g.frame
+        rot = _quat_rot(orn)
+        return [_Shape(s.geom, s.dims, np.array(pos), rot, bool(not any(pos) and np.array_equal(rot, np.eye(3))))]
+
+    def _carrier_pose(self, body_id: int) -> tuple[tuple, tuple]:
+        """World pose (position (3,) m, quaternion xyzw) of the inertial frame of the body's shape link."""
+        link = self._geom(body_id).link
+        if link < 0:
+            return p.getBasePositionAndOrientation(body_id, physicsClientId=self.cid)
+        st = p.getLinkState(body_id, link, computeForwardKinematics=1, physicsClientId=self.cid)
+        return st[0], st[1]
 
     def _body_pose(self, body_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """World position (3,) m and rotation (3, 3) of a body's base (COM) frame."""
-        bp, bo = p.getBasePositionAndOrientation(body_id, physicsClientId=self.cid)
+        """World position (3,) m and rotation (3, 3) of the inertial frame of the link that carries the
+        body's collision shapes (the base (COM) frame for an ordinary object; the lawn link of the table)."""
+        bp, bo = self._carrier_pose(body_id)
         return np.array(bp), _quat_rot(bo)
 
     def _sdf(self, body_id: int, pts: np.ndarray, pose: tuple[np.ndarray, np.ndarray] | None = None
              ) -> np.ndarray | None:
         """Signed distance (...,) m of world points (..., 3) to a rigid body's surface (``pose``: the
-        body's :meth:`_body_pose`, read if None); None if a shape is not analytic (or the base has none)."""
+        body's :meth:`_body_pose`, read if None); None if a shape is not analytic (or none is found)."""
         shapes = self._shapes_of(body_id)
         if not shapes:
             return None
@@ -375,19 +568,19 @@ class ContactField:
         idle hand costs one ``getContactPoints``), and taxel poses are computed only for the links
         that carry load. Soft bodies need all 368 taxel poses.
         """
-        rigid = [b for b in bodies if not b.is_soft]
-        soft = [b for b in bodies if b.is_soft]
-        sg = self._segments(self._query_contacts(rigid), rigid) if rigid else None
-        if sg is None:
+        key = tuple(bodies)
+        split = self._split
+        if split is None or split[0] != key:  # the bodies changed: split them again
+            rigid = [b for b in bodies if not b.is_soft]
+            split = self._split = (key, rigid, [b for b in bodies if b.is_soft], self._plans_for(rigid),
+                                   {b.body_id: j for j, b in enumerate(rigid)})
+        _, rigid, soft, plans, where = split
+        smp = self._rigid_sample(self._query_contacts(rigid), rigid, plans, where) if rigid else None
+        if smp is None:
             self._release(rigid)
             out = np.zeros((self.n, 3))
         else:
-            lay = self._layout(sg.keys)
-            pos, rot = self._link_poses(lay.seg_links)  # (K, 3), (K, 3, 3)
-            K, W = lay.valid.shape
-            M = np.matmul(rot, lay.local).reshape(K, 3, W, 4)  # [k, i, w, c]: world coordinate i
-            Pk = M[:, :, :, 0].transpose(0, 2, 1) + pos[:, None, :]  # (K, W, 3) m
-            out = self._rigid_pack(rigid, sg, lay, Pk, M[:, :, :, 1:].transpose(0, 2, 1, 3))
+            out = self._rigid_pack(rigid, smp)
         if soft:
             P, Fr = self.taxel_world()
             for b in soft:
@@ -399,7 +592,7 @@ class ContactField:
         """Out of contact: release the stick-slip springs of these rigid bodies."""
         rows = [r for r in (self._r_rows.get(b.body_id) for b in rigid) if r in self._r_engaged]
         if rows:
-            self._r_active[rows] = False
+            self._r_act[rows] = False
             self._r_engaged.difference_update(rows)
 
     def _query_contacts(self, rigid: list[BodyRef]):
@@ -408,14 +601,20 @@ class ContactField:
             return p.getContactPoints(self.hand, rigid[0].body_id, physicsClientId=self.cid)
         return p.getContactPoints(self.hand, physicsClientId=self.cid)  # one query; the hand is body A
 
-    def _segments(self, cps, rigid: list[BodyRef]) -> _Segments | None:
-        """Sum the contact points per (body, sensored link); None if no sensored link carries load.
+    def _rigid_sample(self, cps, rigid: list[BodyRef], plans: dict | None = None,
+                      where: dict[int, int] | None = None) -> _RigidSample | None:
+        """The loaded segments of this sample and their normal loads; None if no sensored link carries load.
 
-        A few contact points per sample: summed in plain Python (cheaper than array calls here).
+        The contact points (a few per sample) are summed per (body, link) segment in plain Python, and
+        each segment's rotation and offset are gathered in plain floats (cheaper than array calls at
+        this size); then one array conversion and two matmuls give every loaded taxel in its body's
+        field frame. ``plans``: :meth:`_plans_for` of ``rigid``, ``where``: body id -> position in
+        ``rigid`` (both made if None).
         """
         if not cps:
             return None
-        where = {b.body_id: j for j, b in enumerate(rigid)}
+        if where is None:
+            where = {b.body_id: j for j, b in enumerate(rigid)}
         lut, L = self._slot_lut, len(self.links)
         acc: dict[int, list[float]] = {}
         points: dict[int, list] = {}
@@ -444,207 +643,266 @@ class ContactField:
         keys = tuple(sorted(k for k, a in acc.items() if a[3] > 0))
         if not keys:
             return None
+        plan = (self._plans_for(rigid) if plans is None else plans).get(keys) or self._plan(keys, rigid)
+        cid = self.cid
+        inv = {}  # body position -> field frame origin (3,) m and field <- world rotation, row-major (9,)
+        for j in plan.bodies:
+            g = plan.geoms[j]
+            if g.link < 0:
+                pos, orn = p.getBasePositionAndOrientation(rigid[j].body_id, physicsClientId=cid)
+            else:
+                pos, orn = p.getLinkState(rigid[j].body_id, g.link, computeForwardKinematics=1, physicsClientId=cid)[:2]
+            if g.frame is not None:
+                pos, orn = _compose(pos, orn, *g.frame)
+            r = _matrix_from_quaternion(orn)
+            inv[j] = (pos, (r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8]))
+        lp = {}
+        if plan.child_links:
+            for l, st in zip(plan.child_links, p.getLinkStates(self.hand, plan.child_links, computeForwardKinematics=1,
+                                                               physicsClientId=cid)):
+                lp[l] = (st[4], st[5])
+        if plan.has_palm:
+            lp[-1] = self._palm_pose()
+        ks, kt = self.params.skin_stiffness_N_per_m, self.params.shear_stiffness_N_per_m
         rows = []
-        for k in keys:
-            fx, fy, fz, fn, nx, ny, nz = acc[k]
-            norm = max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
-            rows.append((fn, fx / fn, fy / fn, fz / fn, -nx / norm, -ny / norm, -nz / norm))  # n_c into the object
-        arr = np.array(rows)
-        return _Segments(keys, arr[:, 0], arr[:, 1:4], arr[:, 4:], points)
+        for key, j, l in zip(keys, plan.seg_body, plan.seg_links):
+            bp, ir = inv[j]
+            (px, py, pz), lo = lp[l]
+            r = _matrix_from_quaternion(lo)
+            fx, fy, fz, fn, nx, ny, nz = acc[key]
+            c = -1.0 / max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)  # n_c: from the hand into the object
+            c2 = 1.0 / (fn * kt)  # F / (Fn ks): times the ks-scaled shear axes gives F . s / Fn
+            fx, fy, fz = fx * c2, fy * c2, fz * c2
+            nx, ny, nz = nx * c, ny * c, nz * c
+            # world B = [link rotation | link origin - field origin | n_c | F / (Fn ks)] (3, 6), then
+            # (5, 3) [field <- world rotation; n_c; F / (Fn ks)] (rows 3, 4: B's rotation columns give them
+            # in the link frame), Fn, Fn / k
+            rows.append((r[0], r[1], r[2], px - bp[0], nx, fx, r[3], r[4], r[5], py - bp[1], ny, fy,
+                         r[6], r[7], r[8], pz - bp[2], nz, fz, *ir, nx, ny, nz, fx, fy, fz, fn, fn / ks))
+        a = np.array(rows)
+        K = len(keys)
+        M = np.matmul(a[:, 18:33].reshape(K, 5, 3), a[:, :18].reshape(K, 3, 6))  # (K, 5, 6)
+        vb = M[:, :3, 4:].transpose(0, 2, 1)  # (K, 2, 3): n_c, F / (Fn ks) in the field frame
+        # (K, 5, 4 W): taxel positions and frames in the field frame (rows 0-2); n_c (row 3) and
+        # F / (Fn ks) (row 4) dotted with each column in the link frame: the facing cosine on the normal
+        # columns, the engine friction along (ks sx, ks sy) on the shear columns
+        X = np.matmul(M[:, :, :4], plan.local4)
+        return _RigidSample(plan, a, vb, X, self._loads(rigid, plan, a, vb, X, points, inv))
 
-    def _layout(self, keys: tuple[int, ...]) -> _Layout:
-        """The cached :class:`_Layout` of the loaded segment keys (K,)."""
-        lay = self._layouts.get(keys)
-        if lay is not None:
-            return lay
-        L = len(self.links)
+    def _plans_for(self, rigid: list[BodyRef]) -> dict[tuple[int, ...], _Plan]:
+        """The cache of :class:`_Plan` per segment keys for this list of rigid bodies."""
+        plans = self._plans.get(tuple(rigid))
+        if plans is None:
+            if len(self._plans) >= 64:
+                self._plans.clear()
+                self._split = None
+            plans = self._plans[tuple(rigid)] = {}
+        return plans
+
+    def _plan(self, keys: tuple[int, ...], rigid: list[BodyRef]) -> _Plan:
+        """Build (and cache) the :class:`_Plan` of the loaded segment keys (K,) with these rigid bodies."""
+        L, n1 = len(self.links), self.n + _ROW_PAD
         seg_slot = [k % L for k in keys]
         seg_body = [k // L for k in keys]
+        seg_links = tuple(int(self.links[s]) for s in seg_slot)
         K, W = len(keys), max(len(self._slot_idx[s]) for s in seg_slot)
-        local = np.zeros((K, W, 3, 4))
-        valid = np.zeros((K, W), bool)
-        gidx = np.zeros((K, W), np.int64)
+        local = np.zeros((K, 4, 4, W))  # [k, coordinate (+ homogeneous), column, taxel]
+        local[:, 3, 0, :] = 1.0
+        gidx = np.full((K, W), self.n, np.int64)
         kern = np.zeros((K, W, W))
-        for k, s in enumerate(seg_slot):  # once per new set of segments, not per sample
-            idx = self._slot_idx[s]
+        mu = np.zeros((K, W))
+        for k, (s, j) in enumerate(zip(seg_slot, seg_body)):  # once per new set of segments, not per sample
+            idx, blk, kr, fr = self._slot_data[s]
             n = len(idx)
-            local[k, :n] = self._local_stack[idx]
-            valid[k, :n] = True
+            local[k, :, :, :n] = blk
             gidx[k, :n] = idx
-            kern[k, :n, :n] = self.spread[int(self.links[s])]
-        bstart = _seg_starts(np.array(seg_body))
-        bend = np.append(bstart[1:], K)
-        lay = _Layout(seg_links=[int(self.links[s]) for s in seg_slot], seg_body=seg_body,
-                      local=np.ascontiguousarray(local.transpose(0, 2, 1, 3).reshape(K, 3, 4 * W)),
-                      valid=valid, gidx=gidx, gidx_valid=gidx[valid], gidx3=3 * gidx + 2,
-                      distinct=len(set(seg_slot)) == len(seg_slot), kern=kern,
-                      friction=np.where(valid, self.taxel_friction[gidx], 0.0),
-                      body_ranges=[(seg_body[a], int(a), int(e)) for a, e in zip(bstart, bend)],
-                      bodies=frozenset(seg_body),
-                      m=np.arange(1, W + 1, dtype=float))
-        if len(self._layouts) >= _LAYOUT_CACHE_MAX:
-            self._layouts.clear()
-        self._layouts[keys] = lay
-        return lay
+            kern[k, :n, :n] = kr
+            mu[k, :n] = fr * rigid[j].friction
+        valid = gidx < self.n
+        bodies = tuple(sorted(set(seg_body)))
+        geoms = {j: self._geom(rigid[j].body_id) for j in bodies}
+        rowmap = {j: self._rigid_row(rigid[j].body_id) for j in bodies}
+        seg_row = np.array([rowmap[j] for j in seg_body], np.int64)
+        # signed-distance runs: consecutive bodies with one analytic shape of the same kind share a call
+        runs: list[list] = []
+        bstart = 0
+        for j in bodies:
+            bend = bstart + seg_body.count(j)
+            g = geoms[j]
+            if g.analytic and len(g.shapes) == 1:
+                gk, dims = g.shapes[0].geom, np.tile(g.shapes[0].dims, (bend - bstart, 1))
+                if runs and runs[-1][2] == gk and runs[-1][1] == bstart:
+                    runs[-1][1], runs[-1][3] = bend, np.concatenate([runs[-1][3], dims])
+                else:
+                    runs.append([bstart, bend, gk, dims])
+            else:
+                runs.append([bstart, bend, -1, j])
+            bstart = bend
+        plan = _Plan(keys=keys, seg_links=seg_links, seg_body=tuple(seg_body),
+                     child_links=sorted({l for l in seg_links if l >= 0}), has_palm=-1 in seg_links,
+                     bodies=bodies, geoms=geoms, W=W, local4=np.ascontiguousarray(local.reshape(K, 4, 4 * W)),
+                     valid=valid, gidx=gidx, distinct=len(set(seg_slot)) == len(seg_slot),
+                     gz=3 * gidx + 2, gxy=3 * gidx[:, None, :] + np.arange(2)[None, :, None], kern=kern, mu=mu,
+                     inv_m=1.0 / np.arange(1, W + 1), sdf=tuple(
+                         (k0, k1, gk, dims, 0.5 * dims[:, :3, None] if gk == GEOM_BOX else None)
+                         for k0, k1, gk, dims in runs),
+                     rows=tuple(rowmap[j] for j in bodies), fidx=seg_row[:, None] * n1 + gidx,
+                     fidx3=(3 * seg_row[:, None, None] + np.arange(3)[None, :, None]) * n1 + gidx[:, None, :])
+        plans = self._plans_for(rigid)
+        if len(plans) >= _PLAN_CACHE_MAX:
+            plans.clear()
+        plans[keys] = plan
+        return plan
 
-    def _segment_loads(self, rigid: list[BodyRef], sg: _Segments, lay: _Layout, Pk: np.ndarray, Nk: np.ndarray,
-                       poses: dict[int, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    def _loads(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray, vb: np.ndarray, X: np.ndarray,
+               points: dict[int, list], inv: dict) -> np.ndarray:
         """Padded per-segment normal loads (K, W) N after the skin spread (0 on padding).
 
-        ``Pk`` (K, W, 3) m taxel positions and ``Nk`` (K, W, 3) taxel normals (world) of the segments.
-        Per segment, the engine's summed normal force is spread over the link's taxels as on a Winkler
-        bed (all segments at once), then smoothed by the link's skin kernel (force-conserving).
-        ``poses`` caches the body poses of this sample.
+        ``X`` (K, 3, 4 W): the taxels in their body's field frame (see :class:`_RigidSample`). Per
+        segment, the engine's summed normal force is spread over the link's taxels as on a Winkler bed
+        (all segments at once), then smoothed by the link's skin kernel (force-conserving).
         """
         prm = self.params
-        K, W = lay.valid.shape
-        gaps = np.empty((K, W))
-        for j, k0, k1 in lay.body_ranges:  # one signed-distance call per touching body
-            bid = rigid[j].body_id
-            if bid not in poses:
-                poses[bid] = self._body_pose(bid)
-            g = self._sdf(bid, Pk[k0:k1], poses[bid])
-            gaps[k0:k1] = self._paraboloid(sg, k0, k1, Pk[k0:k1]) if g is None else g
+        W = plan.W
+        P = X[:, :3, :W]
+        runs = plan.sdf
+        if len(runs) == 1 and runs[0][2] == GEOM_BOX:  # boxes only (e.g. a box and the table's box)
+            gaps = _box_sdf(runs[0][4], P)
+        elif len(runs) == 1 and runs[0][2] >= 0:
+            gaps = sdf_geom(runs[0][2], runs[0][3], P, axis=-2)
+        else:
+            gaps = np.empty(plan.valid.shape)
+            for k0, k1, gk, dims, half in runs:
+                if gk == GEOM_BOX:
+                    gaps[k0:k1] = _box_sdf(half, P[k0:k1])
+                elif gk >= 0:
+                    gaps[k0:k1] = sdf_geom(gk, dims, P[k0:k1], axis=-2)
+                else:
+                    gaps[k0:k1] = self._gaps_general(rigid, plan, k0, k1, dims, P[k0:k1], vb, points, inv)
         # only taxels facing the object (padding has a zero normal) within range of the closest one
-        gaps = np.where(np.einsum("kwi,ki->kw", Nk, sg.n_c) > 0.2, gaps, np.inf)
-        g = gaps - np.minimum(gaps.min(axis=1, keepdims=True), 1e300)  # a segment facing away stays at inf
-        gs = np.where(g <= prm.contact_range_m, g, np.inf)
-        # Winkler: depth d0 with sum k max(0, d0 - g) = Fn. Loading the m smallest gaps needs
-        # d0_m = (Fn / k + their sum) / m; every d0_m >= d0 with equality for the true m: d0 = min_m d0_m.
-        d0 = ((sg.Fn / prm.skin_stiffness_N_per_m)[:, None] + np.cumsum(np.sort(gs, axis=1), axis=1)) / lay.m
-        depth = np.maximum(0.0, np.minimum(d0.min(axis=1, keepdims=True), 1e300) - gs)  # no facing taxel: 0
-        # loads k * depth, scaled to carry exactly Fn (force conservation)
-        load = depth * (sg.Fn / np.maximum(depth.sum(axis=1), 1e-300))[:, None]
-        return np.matmul(lay.kern, load[:, :, None])[:, :, 0]
+        gaps = np.where(X[:, 3, 3 * W:] > 0.2, gaps, np.inf)
+        lim = gaps.min(axis=1, keepdims=True)
+        lim += prm.contact_range_m  # a segment facing away: inf, all its gaps stay inf
+        gs = np.where(gaps > lim, np.inf, gaps)
+        # Winkler: depth d0 with sum k max(0, d0 - g) = Fn (exactly: no rescaling needed). Loading the m
+        # smallest gaps needs d0_m = (Fn / k + their sum) / m; every d0_m >= d0 with equality for the
+        # true m: d0 = min_m d0_m. The loads k (d0 - g)+ then go through the link's kernel (k folded in).
+        d0 = np.cumsum(np.sort(gs, axis=1), axis=1)
+        d0 += a[:, 34:35]
+        d0 *= plan.inv_m
+        depth = d0.min(axis=1, keepdims=True, initial=1e300) - gs  # no facing taxel: 1e300 - inf = -inf
+        np.maximum(depth, 0.0, out=depth)
+        return np.matmul(plan.kern, depth[:, :, None])[:, :, 0]
 
-    def _paraboloid(self, sg: _Segments, k0: int, k1: int, Pk: np.ndarray) -> np.ndarray:
-        """Gaps (k, W) m of the taxels ``Pk`` (k, W, 3) of segments k0..k1 to a paraboloid (radius
-        ``fallback_radius_m``) around each contact point of the same segment (the nearest one)."""
-        pts = [sg.points[sg.keys[k]] for k in range(k0, k1)]
-        rel = Pk[:, :, None, :] - np.array([q for ps in pts for q in ps])  # (k, W, C, 3)
-        along = np.einsum("kwci,ki->kwc", rel, sg.n_c[k0:k1])
-        par = (_rowdot(rel, rel) - along ** 2) / (2 * self.params.fallback_radius_m) - along
+    def _gaps_general(self, rigid: list[BodyRef], plan: _Plan, k0: int, k1: int, j: int, P: np.ndarray,
+                      vb: np.ndarray, points: dict[int, list], inv: dict) -> np.ndarray:
+        """Gaps (k, W) m of the taxels ``P`` (k, 3, W) (field frame) of segments k0..k1 of body ``j``: the
+        minimum over its analytic shapes, or else the paraboloid (radius ``fallback_radius_m``) around
+        each contact point of the same segment (the nearest one)."""
+        g = plan.geoms[j]
+        if g.analytic:
+            best = None
+            for sh in g.shapes:  # x_s = rot^T (x - pos)
+                d = sdf_geom(sh.geom, sh.dims, np.matmul(sh.rot.T, P - sh.pos[:, None]), axis=-2)
+                best = d if best is None else np.minimum(best, d)
+            return best
+        pts = [points[plan.keys[k]] for k in range(k0, k1)]
+        bp, ir = inv[j]
+        C = (np.array([q for ps in pts for q in ps]) - bp) @ np.array(ir).reshape(3, 3).T  # (C, 3) field frame
+        rel = P[:, :, :, None] - C.T[None, :, None, :]  # (k, 3, W, C)
+        along = np.einsum("kiwc,ki->kwc", rel, vb[k0:k1, 0])
+        par = (np.einsum("kiwc,kiwc->kwc", rel, rel) - along ** 2) / (2 * self.params.fallback_radius_m) - along
         if k1 - k0 > 1:  # only the contact points of the same segment
             seg_of = np.array([k for k, ps in enumerate(pts) for _ in ps])  # (C,) segment of each point
             par = np.where((np.arange(k1 - k0)[:, None] != seg_of)[:, None, :], np.inf, par)
         return par.min(axis=2)
 
-    def _rigid_pack(self, rigid: list[BodyRef], sg: _Segments, lay: _Layout, Pk: np.ndarray,
-                    Frk: np.ndarray) -> np.ndarray:
+    def _rigid_pack(self, rigid: list[BodyRef], smp: _RigidSample) -> np.ndarray:
         """Normal loads and stick-slip shear of all rigid bodies: (368, 3) N (x, y shear; z normal).
 
-        ``Pk`` (K, W, 3) m and ``Frk`` (K, W, 3, 3) world taxel positions and frames of the segments.
-        Shear is vectorised over the (taxel, body) pairs in contact, with the anchors (body frame,
-        stacked over bodies) taken to world coordinates; a taxel out of contact releases its spring
-        (its anchor is set again at the next first contact). Only new or slipping anchors are
-        written back.
+        Vectorised over the padded (K, W) entries in the field frames: the anchors (field frame,
+        stacked over bodies, coordinate-major) are gathered by the plan's flat indices; a taxel out of
+        contact carries no shear and releases its spring (its anchor is set again at the next first
+        contact). The state of every entry is written back (unchanged anchors keep their value).
         """
         prm = self.params
         ks = prm.shear_stiffness_N_per_m
-        poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        fnk = self._segment_loads(rigid, sg, lay, Pk, Frk[..., 2], poses)
-        self._release([b for j, b in enumerate(rigid) if j not in lay.bodies])
-        seg_rows = [self._rigid_row(rigid[j].body_id) for j in lay.seg_body]  # stick-state row per segment
-        kp, wp = np.nonzero(fnk > prm.min_normal_N)  # (taxel, body) pairs in contact, grouped by segment
-        if len(kp) == 0:
-            self._r_active[seg_rows] = False
-            self._r_engaged.difference_update(seg_rows)
-            return self._pack(lay, fnk)
-        tt = lay.gidx[kp, wp]
-        if len(lay.body_ranges) == 1:  # one loaded body (the usual case): its pose for all pairs
-            rows = seg_rows[0]
-            bp, R = poses[rigid[lay.seg_body[0]].body_id]
-        else:
-            rows = np.array(seg_rows)[kp]
-            bp = np.array([poses[rigid[j].body_id][0] for j in lay.seg_body])[kp]  # (T, 3)
-            R = np.array([poses[rigid[j].body_id][1] for j in lay.seg_body])[kp]  # (T, 3, 3)
-        prev = self._r_active[rows, tt]
-        anchor = self._r_anchor[rows, tt]  # body frame m
-        aw = anchor @ R.T + bp if R.ndim == 2 else np.einsum("tij,tj->ti", R, anchor) + bp  # world m
-        Ps, fnp, Frs = Pk[kp, wp], fnk[kp, wp], Frk[kp, wp]
-        normals = Frs[:, :, 2]
-        aw = np.where(prev[:, None], aw, Ps)  # first contact: anchored at the point under the taxel
-        d = aw - Ps
-        total = ks * (d - _rowdot(d, normals)[:, None] * normals)  # tangential spring (world)
-        et = 0.0
-        if prm.engine_shear:  # plus the engine's friction, distributed like the normal load, tangential part
-            fts = fnp[:, None] * sg.Fl_per_Fn[kp]
-            et = fts - _rowdot(fts, normals)[:, None] * normals
-            total += et
-        lim = self._mu(rigid, sg.keys, lay)[kp, wp] * fnp  # friction cone
-        mag = np.sqrt(_rowdot(total, total))
+        plan, X, fnk = smp.plan, smp.X, smp.fnk
+        K, W = fnk.shape
+        if len(rigid) > len(plan.bodies):
+            self._release([b for j, b in enumerate(rigid) if j not in plan.geoms])
+        rows = list(plan.rows)
+        act = self._r_act
+        touch = fnk > prm.min_normal_N  # (K, W) in contact
+        P, S = X[:, :3, :W], X[:, :3, W:3 * W]  # positions (K, 3, W) m; ks sx then ks sy (K, 3, 2 W) N/m
+        S4 = S.reshape(K, 3, 2, W)
+        fn_t = np.where(touch, fnk, 0.0)  # no shear outside contact: zero load there makes the cone zero
+        prev = act.reshape(-1)[plan.fidx]  # (K, W) spring engaged before this sample
+        # (K, 3, W) anchors, field frame; a new contact is anchored at the point under the taxel
+        A = np.where(prev[:, None, :], self._r_anc.reshape(-1)[plan.fidx3], P)
+        # shear along (sx, sy) (K, 2, W) N: the tangential spring (the frames are orthonormal, so the
+        # tangential part of a force has these components; ks is folded into S) plus the engine's
+        # friction, distributed like the normal load (plain ufuncs and sums: cheap right after physics)
+        u = ((A - P)[:, :, None, :] * S4).sum(axis=1)
+        if prm.engine_shear:
+            ue = X[:, 4, W:3 * W].reshape(K, 2, W) * fn_t[:, None, :]  # fn F / (Fn ks) . ks s
+            u += ue
+        mag = u * u
+        mag = np.sqrt(mag.sum(axis=1))
+        lim = plan.mu * fn_t  # friction cone
         slip = mag > lim
-        changed = ~prev
-        if slip.any():  # limit to the cone; re-anchor so the spring carries what is left
-            total *= np.where(slip, lim / np.maximum(mag, 1e-15), 1.0)[:, None]
-            aw = np.where(slip[:, None], Ps + (total - et) / ks, aw)
-            changed |= slip
-        self._r_active[seg_rows] = False  # engaged exactly where in contact now
-        self._r_active[rows, tt] = True
-        self._r_engaged.update(seg_rows)
-        if changed.any():  # back to the body frame: (aw - bp) R
-            c = changed
-            if R.ndim == 2:
-                self._r_anchor[rows, tt[c]] = (aw[c] - bp) @ R
-            else:
-                self._r_anchor[rows[c], tt[c]] = np.einsum("ti,tij->tj", aw[c] - bp[c], R[c])
-        return self._pack(lay, fnk, tt, np.einsum("ti,tia->ta", total, Frs[:, :, :2]))
+        if slip.any():  # limit to the cone (lim / mag where slipping, else 1); re-anchor so the spring carries the rest
+            u *= (lim / np.maximum(mag, lim + 1e-300))[:, None, :]
+            spring = (S4 * (u - ue if prm.engine_shear else u)[:, None, :, :]).sum(axis=2)
+            spring *= 1.0 / (ks * ks)
+            spring += P
+            A = np.where(slip[:, None, :], spring, A)
+        for r in rows:  # engaged exactly where in contact now
+            act[r] = False
+        act.reshape(-1)[plan.fidx] = touch
+        self._r_engaged.update(rows)
+        self._r_anc.reshape(-1)[plan.fidx3] = A
+        return self._pack(plan, fnk, u)
 
     def _rigid_row(self, body_id: int) -> int:
-        """Row of a rigid body in the stacked stick-slip state (``_r_active`` (B, 368), ``_r_anchor`` (B, 368, 3))."""
+        """Row of a rigid body in the stacked stick-slip state (``_r_act`` (B, 369), ``_r_anc`` (B, 3, 369))."""
         row = self._r_rows.get(body_id)
         if row is None:
             row = self._r_rows[body_id] = len(self._r_rows)
-            if row >= len(self._r_active):
-                self._r_active = np.concatenate([self._r_active, np.zeros_like(self._r_active)])
-                self._r_anchor = np.concatenate([self._r_anchor, np.zeros_like(self._r_anchor)])
+            if row >= len(self._r_act):
+                self._r_act = np.concatenate([self._r_act, np.zeros_like(self._r_act)])
+                self._r_anc = np.concatenate([self._r_anc, np.zeros_like(self._r_anc)])
             self._stick[body_id] = _RigidStick(self, row)
         return row
 
-    def _mu(self, rigid: list[BodyRef], keys: tuple[int, ...], lay: _Layout) -> np.ndarray:
-        """(K, W) friction coefficient object x skin link of each padded entry of the segments ``keys``
-        (cached per segments and object frictions)."""
-        key = (keys, tuple(rigid[j].friction for j in lay.seg_body))
-        mu = self._mu_cache.get(key)
-        if mu is None:
-            if len(self._mu_cache) >= _LAYOUT_CACHE_MAX:
-                self._mu_cache.clear()
-            mu = self._mu_cache[key] = np.array(key[1])[:, None] * lay.friction
-        return mu
+    def _pack(self, plan: _Plan, fnk: np.ndarray, shear: np.ndarray | None = None) -> np.ndarray:
+        """(368, 3) N from the padded normal loads ``fnk`` (K, W) N and shear ``shear`` (K, 2, W) N (along
+        sx, sy), by flat indices; padding lands on a scratch row that is dropped."""
+        if plan.distinct:  # no two segments share a link: every taxel appears once
+            out = np.zeros(3 * (self.n + _ROW_PAD))
+            out[plan.gz] = fnk
+            if shear is not None:
+                out[plan.gxy] = shear
+            return out.reshape(-1, 3)[:self.n]
+        # a link touched by several bodies: one accumulating scatter
+        idx, w = plan.gz.ravel(), fnk.ravel()
+        if shear is not None:
+            idx, w = np.concatenate([idx, plan.gxy.ravel()]), np.concatenate([w, shear.ravel()])
+        return np.bincount(idx, weights=w, minlength=3 * (self.n + _ROW_PAD)).reshape(-1, 3)[:self.n]
 
-    def _pack(self, lay: _Layout, fnk: np.ndarray, tt: np.ndarray | None = None,
-              shear: np.ndarray | None = None) -> np.ndarray:
-        """(368, 3) N from the padded normal loads ``fnk`` (K, W) N and the pairs' shear ``shear`` (T, 2) N
-        (along sx, sy) at the taxels ``tt`` (T,)."""
-        if lay.distinct:  # no two segments share a link: every taxel appears once
-            out = np.zeros((self.n, 3))
-            out[lay.gidx_valid, 2] = fnk[lay.valid]
-            if tt is not None:
-                out[tt, :2] = shear
-            return out
-        # a link touched by several bodies: one accumulating scatter, flat index 3 taxel + axis
-        flat, w = [lay.gidx3.ravel()], [fnk.ravel()]
-        if tt is not None:
-            flat += [3 * tt, 3 * tt + 1]
-            w += [shear[:, 0], shear[:, 1]]
-        return np.bincount(np.concatenate(flat), weights=np.concatenate(w), minlength=3 * self.n).reshape(self.n, 3)
-
-    def _rigid_normal(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray, cps=None) -> tuple[np.ndarray, np.ndarray]:
-        """One rigid body: per-taxel normal load (368,) N and distributed engine tangential force (368, 3)
-        world N, from the world taxel poses ``P`` (368, 3), ``Fr`` (368, 3, 3) (the path of
-        :meth:`compute`, for checks). ``cps``: the body's ``getContactPoints`` (queried if None)."""
+    def _rigid_normal(self, b: BodyRef, cps=None) -> tuple[np.ndarray, np.ndarray]:
+        """One rigid body: per-taxel normal load (368,) N and distributed engine force (368, 3) world N,
+        by the path of :meth:`compute` (for checks). ``cps``: the body's ``getContactPoints`` (queried if None)."""
         if cps is None:
             cps = p.getContactPoints(self.hand, b.body_id, physicsClientId=self.cid)
         fn, ft = np.zeros(self.n), np.zeros((self.n, 3))
-        sg = self._segments(cps, [b])
-        if sg is None:
+        smp = self._rigid_sample(cps, [b])
+        if smp is None:
             return fn, ft
-        lay = self._layout(sg.keys)
-        Nk = np.where(lay.valid[..., None], Fr[lay.gidx][..., 2], 0.0)  # padding: zero normal, as in compute
-        fnk = self._segment_loads([b], sg, lay, P[lay.gidx], Nk, {})
-        fn[lay.gidx_valid] = fnk[lay.valid]
+        valid, gv = smp.plan.valid, smp.plan.gidx[smp.plan.valid]
+        fn[gv] = smp.fnk[valid]
         if self.params.engine_shear:
-            ft[lay.gidx_valid] = (fnk[:, :, None] * sg.Fl_per_Fn[:, None, :])[lay.valid]
+            ft[gv] = (smp.fnk[:, :, None] * smp.a[:, None, 30:33])[valid] * self.params.shear_stiffness_N_per_m
         return fn, ft
 
     def _soft_normal(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray):

@@ -1,7 +1,9 @@
 """The simulated uSkin sensor: contact field + transducer at its own rate, with latency.
 
 ``SimTactileSensor(world)`` uses only ``world.client_id``, ``hand_id``, ``link_index``,
-``object`` (``body_id``, ``is_soft``, ``spec.friction`` and soft stiffness) and ``table_id``.
+``object`` (``body_id``, ``is_soft``, ``spec`` (soft stiffness, friction) and, for a soft object, an
+applied ``friction`` or ``world.scene_params()['friction']`` if present) and ``table_id``; rigid
+frictions are read from the engine (what the world applied, randomisation included).
 Call ``maybe_sample(t_s)`` after every physics step; ``latest(t_s)`` gives what a reader sees
 at ``t_s`` (the newest sample taken at or before ``t_s - latency_s``).
 """
@@ -17,7 +19,7 @@ import pybullet as p
 from twin.assets import asset_dir
 from twin.config import load_config
 from twin.hand import HandSpec, load_hand
-from twin.tactile.field import BodyRef, ContactField, FieldParams
+from twin.tactile.field import BodyRef, ContactField, FieldParams, shape_link
 from twin.tactile.transducer import DEFAULT_CONFIG, Transducer, TransducerParams, load_baseline
 from twin.tactile.xela import XelaFrame, parse_frame, serialize_frame
 
@@ -71,20 +73,40 @@ def _soft_stiffness(spec) -> float:
     return 200.0
 
 
+def _object_friction(world, obj, soft: bool) -> float:
+    """The friction the engine applies to the world's object: a rigid body's lateral friction as set in
+    the engine (World randomises it: nominal x friction scale), else the applied value the world
+    recorded (an explicit ``friction`` on the object record, or the scene parameters of the last
+    reset), else the record's spec (0.5 without one)."""
+    if not soft:
+        cid, bid = world.client_id, int(obj.body_id)
+        return float(p.getDynamicsInfo(bid, shape_link(cid, bid), physicsClientId=cid)[1])
+    applied = getattr(obj, "friction", None)
+    if applied is None:
+        params = getattr(world, "scene_params", None)
+        params = params() if callable(params) else None
+        spec = getattr(obj, "spec", None)
+        if isinstance(params, dict) and "friction" in params and (
+                spec is None or params.get("object", getattr(spec, "name", None)) == getattr(spec, "name", None)):
+            applied = params["friction"]
+    if applied is None:
+        applied = getattr(getattr(obj, "spec", None), "friction", 0.5)
+    return float(applied)
+
+
 def world_bodies(world) -> list[BodyRef]:
-    """BodyRefs of the world's object (soft or rigid) and table."""
+    """BodyRefs of the world's object (soft or rigid) and table, with the frictions in force."""
     out = []
     obj = getattr(world, "object", None)
     if obj is not None and getattr(obj, "body_id", None) is not None:
         spec = getattr(obj, "spec", None)
-        fr = float(getattr(spec, "friction", 0.5)) if spec is not None else 0.5
         soft = bool(getattr(obj, "is_soft", False))
-        out.append(BodyRef(int(obj.body_id), soft, _soft_stiffness(spec) if soft else float("inf"), fr))
+        out.append(BodyRef(int(obj.body_id), soft, _soft_stiffness(spec) if soft else float("inf"),
+                           _object_friction(world, obj, soft)))
     table = getattr(world, "table_id", None)
     if table is not None and table >= 0:
         # the lawn is link 0 of the table (a prismatic joint on a fixed base); a jointless table is its base
-        link = 0 if p.getNumJoints(table, physicsClientId=world.client_id) > 0 else -1
-        fr = p.getDynamicsInfo(table, link, physicsClientId=world.client_id)[1]
+        fr = p.getDynamicsInfo(table, shape_link(world.client_id, table), physicsClientId=world.client_id)[1]
         out.append(BodyRef(int(table), False, float("inf"), float(fr)))
     return out
 
@@ -128,10 +150,9 @@ class SimTactileSensor:
         self._rest = self._make(self._next_t, np.zeros((self.field.n, 3)))
 
     def _make(self, t_s: float, forces: np.ndarray) -> TactileSample:
-        counts = self.transducer.forward(forces, t_s)
+        counts, newtons = self.transducer.sample(forces, t_s)
         self._count += 1
-        return TactileSample(time_s=t_s, counts=counts, forces_N=self.transducer.to_newtons(counts),
-                             true_forces_N=forces, message=self._count)
+        return TactileSample(time_s=t_s, counts=counts, forces_N=newtons, true_forces_N=forces, message=self._count)
 
     def _bodies(self) -> list[BodyRef]:
         """:func:`world_bodies`, re-read when the world's object or table changes (and at ``reset``)."""

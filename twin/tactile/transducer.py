@@ -14,9 +14,20 @@ Signal chain per sample (all vectorised over the 368 taxels, server order):
    and clamped to 0..65535. Drift is an Ornstein-Uhlenbeck walk per taxel/axis.
 
 Steps 1-3 are linear and never mix modules: they run as one precomputed (3 m, 3 m) matrix per
-module that carries load (an unloaded skin reads exactly 0 before step 5). Per sample the noise
-and the drift innovation come from one draw of the seeded generator (same stream as drawing them
-one after the other).
+module (with the per-taxel sensitivity folded in, so the play operator runs in count units; it
+commutes with the positive scaling), stacked per module size and applied to the size groups that
+carry load (an unloaded skin reads exactly 0 before step 5).
+
+The random part does not depend on the load and is drawn ahead in blocks of ``AHEAD_SAMPLES``
+samples from the seeded generator: per block the noise (B, 368, 3) (standard normals), then the
+drift innovations (B, 368, 3) (unused for a sample whose time did not advance). The innovations
+(0.04 drift std per 50 ms step) are uniform with zero mean and unit variance, from 16 raw random
+bits each (far cheaper than a normal); the drift, a decaying sum of ~tau/dt = 1200 of them, is
+Gaussian (central limit) with the exact stationary std and correlation time. The generator is SFC64. The block also holds the drift walk and the rest reading
+(noise + baseline + drift) of each sample, computed for the current step length and recomputed from
+the current sample on if the step changes (steps are taken to 1 ns), and, once an unloaded sample
+asks for it, the unloaded reading (rounded counts and their N). So an unloaded sample costs no
+arithmetic, and the stream depends only on the seed and the number of samples.
 
 The inverse (``to_newtons``) uses the baseline and sensitivities only (as XELA's calibrated
 output does). Calibration against real recordings enters via :func:`fit_baseline` /
@@ -38,6 +49,10 @@ from twin.hand import HandSpec, load_hand
 
 N_TAXELS = 368
 DEFAULT_CONFIG = "uskin_default.toml"
+AHEAD_SAMPLES = 32  # samples of noise / drift drawn ahead per block
+# drift innovation = (bits - UNIFORM_MID) * UNIFORM_SCALE for 16 uniform random bits: mean 0, variance 1
+UNIFORM_MID = 32767.5
+UNIFORM_SCALE = float(np.sqrt(12.0 / (65536.0 ** 2 - 1.0)))
 
 
 class CalibrationError(ValueError):
@@ -153,9 +168,36 @@ def fit_sensitivity(frames: np.ndarray, forces_N: np.ndarray, baseline: np.ndarr
 
 @dataclass
 class _State:
-    hyst: np.ndarray
-    drift: np.ndarray
-    t_last: float | None = None
+    hyst: np.ndarray  # (368, 3) counts (N-equivalent x sensitivity), play-operator state
+    drift: np.ndarray  # (368, 3) LSB, drift after the last sample
+    t_last: float | None = None  # s, time of the last sample
+
+
+class _Ahead:
+    """The random part of the next ``B`` samples (see the module docstring), in buffers that are
+    reused block after block (fresh large arrays per block would cost page faults).
+
+    ``noise`` (B, 368, 3) standard normals; ``bits`` (B, 368, 3) uint16 the drift innovations'
+    random bits; ``i`` the next sample (B: the block is used up); for the samples ``i..B-1``,
+    assuming each advances the time by ``dt`` s (0: none): ``drift`` (B, 368, 3) LSB after the
+    sample, ``rest`` (B, 368, 3) float counts noise + baseline + drift (only sample ``i`` if ``dt``
+    is None: an irregular step); for the samples ``idle_at..idle_end-1``: ``idle`` (B, 368, 3)
+    uint16 the unloaded reading and ``idle_N`` (B, 368, 3) its N; ``tmp`` (B, 368, 3) scratch.
+    """
+
+    def __init__(self, b: int):
+        shape = (b, N_TAXELS, 3)
+        self.noise, self.drift, self.rest, self.idle_N, self.tmp = (np.empty(shape) for _ in range(5))
+        self.idle = np.empty(shape, np.uint16)
+        self.bits = np.empty(shape, np.uint16)
+        self.i, self.idle_at, self.idle_end = b, 0, 0  # idle readings valid for idle_at..idle_end-1
+        self.dt: float | None = None
+
+    def refill(self, rng: np.random.Generator) -> None:
+        """Draw the next block: the noise normals, then the innovations' bits (4 per raw 64-bit draw)."""
+        rng.standard_normal(out=self.noise)
+        self.bits.reshape(-1)[:] = rng.bit_generator.random_raw(self.bits.size // 4).view(np.uint16)
+        self.i, self.idle_at, self.idle_end, self.dt = 0, 0, 0, None
 
 
 @dataclass
@@ -170,7 +212,7 @@ class Transducer:
     coupling: np.ndarray  # (368, 3, 3)
     spread: np.ndarray  # (368, 368)
     poisson: np.ndarray  # (368, 368, 2): shear_x/y per N of neighbour normal load
-    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    rng: np.random.Generator = field(default_factory=lambda: np.random.Generator(np.random.SFC64(0)))
     state: _State | None = None
 
     @classmethod
@@ -237,116 +279,192 @@ class Transducer:
 
     # ------------------------------------------------------------------ run
     def reset(self, *, seed: int | None = None) -> None:
-        """Clear hysteresis, draw a fresh drift state from ``seed`` (and build the per-module maps once)."""
+        """Clear hysteresis, draw a fresh drift state from ``seed`` (and build the per-module maps once).
+
+        The generator is NumPy's SFC64 (the fastest of its bit generators) seeded with ``seed`` (None:
+        fresh entropy); the same seed gives the same readings for the same calls."""
         self._blocks()
-        self._scale_cache: dict[tuple, tuple[float, np.ndarray]] = {}
-        self.rng = np.random.default_rng(seed)
+        self._drift_cache: dict[tuple, tuple[float, np.ndarray]] = {}
+        self.rng = np.random.Generator(np.random.SFC64(seed))
         dstd = np.array([self.params.drift_std_x_LSB, self.params.drift_std_y_LSB, self.params.drift_std_z_LSB])
         self.state = _State(hyst=np.zeros((N_TAXELS, 3)), drift=self.rng.standard_normal((N_TAXELS, 3)) * dstd)
+        self._ahead = _Ahead(AHEAD_SAMPLES)
+        self._last_dt: float | None = None  # s, the step of the last sample
 
     def transduce(self, forces_N: np.ndarray) -> np.ndarray:
         """Deterministic part: (368, 3) N -> (368, 3) float N-equivalent after spread/Poisson/coupling/hysteresis."""
-        return self._transduce(forces_N)[0]
+        return self._transduce(forces_N)[0] / self.sensitivity
 
     def _transduce(self, forces_N: np.ndarray) -> tuple[np.ndarray, bool]:
-        """:meth:`transduce` and whether any reading is non-zero (False: the result is all zeros).
+        """:meth:`transduce` times the sensitivity, (368, 3) float counts above the rest reading, and
+        whether any reading is non-zero (False: the result is all zeros).
 
         Spread, Poisson shear and coupling are one linear map per module (they never mix modules),
-        applied only to the modules that carry load; an unloaded taxel reads exactly 0 (the play
-        operator clips its state to the band ``[0, 0]``), so an idle skin costs no arithmetic.
+        stacked per module size and applied to the size groups that carry load; an unloaded taxel
+        reads exactly 0 (the play operator clips its state to the band ``[0, 0]``), so an idle skin
+        costs no arithmetic.
         """
-        f = np.asarray(forces_N, float)
+        f = forces_N if type(forces_N) is np.ndarray and forces_N.dtype == np.float64 else np.asarray(forces_N, float)
         if f.shape != (N_TAXELS, 3):
             raise ValueError(f"forces_N must be (368, 3), got {f.shape}")
         if not f.any():
             self.state.hyst = np.zeros((N_TAXELS, 3))
             return self.state.hyst, False
-        perm, inv, module_of3, bounds, blocks = self._blocks()
-        fp = f[perm]  # taxels grouped by module: each module is one contiguous slice
-        lin = np.zeros((N_TAXELS, 3))
-        for m in np.flatnonzero(np.bincount(module_of3, weights=np.abs(fp.ravel()))).tolist():  # loaded modules
-            s, e = bounds[m]
-            lin[s:e] = (blocks[m] @ fp[s:e].ravel()).reshape(e - s, 3)
-        lin = lin[inv]  # back to server order
-        band = (self.params.hysteresis_frac / 2) * np.abs(lin)
-        y = np.minimum(np.maximum(self.state.hyst, lin - band), lin + band)  # = clip (band >= 0)
+        perm3, inv3, groups = self._blk_cache or self._blocks()
+        fp = f.reshape(-1)[perm3]  # (1104,) taxels grouped by module size, then module
+        lin = np.zeros(3 * N_TAXELS)
+        for s, e, n, d, maps in groups:
+            x = fp[s:e]
+            if x.any():  # the group's modules at once: (n, 3 m, 3 m) @ (n, 3 m, 1)
+                np.matmul(maps, x.reshape(n, d, 1), out=lin[s:e].reshape(n, d, 1))
+        lin = lin[inv3].reshape(N_TAXELS, 3)  # back to server order
+        band = np.abs(lin)
+        band *= 0.5 * self.params.hysteresis_frac
+        y = np.maximum(self.state.hyst, lin - band)
+        lin += band
+        np.minimum(y, lin, out=y)  # = clip (band >= 0)
         self.state.hyst = y
         return y, True
 
-    def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int]], list[np.ndarray]]:
-        """Per-module linear maps (cached), with the taxels grouped by module: ``perm`` (368,) server
-        index of each grouped position, ``inv`` (368,) its inverse, the module of each grouped force
-        component (1104,), each module's slice ``(start, end)`` and its (3 m, 3 m) map of the module's
-        flattened (m, 3) forces (spread, then Poisson shear from the spread normal loads, then the
-        per-taxel 3x3 coupling). Entries of ``spread`` / ``poisson`` across modules (none for
-        :meth:`from_params`) merge those modules into one block."""
+    def _blocks(self) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, int, int, np.ndarray]]]:
+        """Per-module linear maps (cached), grouped by module size: ``perm3`` (1104,) flat server index
+        (3 taxel + axis) of each grouped component (the modules of one size contiguous, module after
+        module), ``inv3`` (1104,) its inverse, and per size group ``(start, end, n, 3 m, maps)``: its
+        slice of the grouped flat (1104,) force vector and the n stacked (3 m, 3 m) maps (LSB/N) of each
+        module's flattened (m, 3) forces to counts (spread, then Poisson shear from the spread normal
+        loads, then the per-taxel 3x3 coupling, then the sensitivity). Entries of ``spread`` /
+        ``poisson`` across modules (none for :meth:`from_params`) merge those modules into one block."""
         if getattr(self, "_blk_cache", None) is None:
             from scipy.sparse.csgraph import connected_components
 
             link = (self.spread != 0) | (self.poisson != 0).any(axis=-1)
             same = self.spec.layout.module_id[:, None] == self.spec.layout.module_id[None, :]
             _, module_of = connected_components(link | link.T | same, directed=False)
-            perm = np.argsort(module_of, kind="stable")
-            counts = np.bincount(module_of)
-            ends = np.cumsum(counts)
-            bounds = [(int(e - c), int(e)) for c, e in zip(counts, ends)]
-            blocks = []
-            for s, e in bounds:
-                idx = perm[s:e]
-                S = self.spread[np.ix_(idx, idx)]  # (m, m)
-                PS = np.einsum("ija,jk->aik", self.poisson[np.ix_(idx, idx)], S)  # (2, m, m): shear from normals
-                V = np.zeros((len(idx), 3, len(idx), 3))  # V[i, a, k, b]: reading i, axis a per force k, axis b
-                for ax in range(3):
-                    V[:, ax, :, ax] = S
-                V[:, 0, :, 2] += PS[0]
-                V[:, 1, :, 2] += PS[1]
-                A = np.einsum("ica,iakb->ickb", self.coupling[idx], V)
-                blocks.append(np.ascontiguousarray(A.reshape(3 * len(idx), 3 * len(idx))))
-            self._blk_cache = (perm, np.argsort(perm), np.repeat(module_of[perm], 3), bounds, blocks)
+            sizes = np.bincount(module_of)
+            order = sorted(range(len(sizes)), key=lambda m: (sizes[m], m))
+            members = [np.flatnonzero(module_of == m) for m in order]
+            perm = np.concatenate(members)
+            groups, start = [], 0
+            for size in sorted(set(sizes.tolist())):
+                maps = []
+                for idx in (idx for idx in members if len(idx) == size):
+                    S = self.spread[np.ix_(idx, idx)]  # (m, m)
+                    PS = np.einsum("ija,jk->aik", self.poisson[np.ix_(idx, idx)], S)  # (2, m, m): shear from normals
+                    V = np.zeros((len(idx), 3, len(idx), 3))  # V[i, a, k, b]: reading i, axis a per force k, axis b
+                    for ax in range(3):
+                        V[:, ax, :, ax] = S
+                    V[:, 0, :, 2] += PS[0]
+                    V[:, 1, :, 2] += PS[1]
+                    A = np.einsum("ica,iakb->ickb", self.coupling[idx], V) * self.sensitivity[idx][:, :, None, None]
+                    maps.append(A.reshape(3 * size, 3 * size))
+                end = start + 3 * size * len(maps)
+                groups.append((start, end, len(maps), 3 * size, np.ascontiguousarray(np.stack(maps))))
+                start = end
+            perm3 = (3 * perm[:, None] + np.arange(3)).ravel()
+            self._blk_cache = (perm3, np.argsort(perm3), groups)
         return self._blk_cache
 
     def forward(self, forces_N: np.ndarray, t_s: float = 0.0) -> np.ndarray:
-        """(368, 3) N in taxel frames -> (368, 3) uint16 raw counts (server order) at time ``t_s``.
+        """(368, 3) N in taxel frames -> (368, 3) uint16 raw counts (server order) at time ``t_s`` s
+        (:meth:`sample` without the N)."""
+        return self.sample(forces_N, t_s)[0]
 
-        Random numbers per sample: the noise (368, 3), then, if ``t_s`` advanced, the innovation of
-        the Ornstein-Uhlenbeck drift (368, 3), in one draw.
+    def sample(self, forces_N: np.ndarray, t_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """One sample at ``t_s`` s: raw counts (368, 3) uint16 and their reading in N (368, 3) float
+        (= ``to_newtons(counts)``).
+
+        counts = clamp(rint(noise + baseline + drift + sensitivity * transduce(F))); the drift takes an
+        Ornstein-Uhlenbeck step over the time since the last sample (taken to 1 ns; none at the first
+        sample or if the time did not advance). The returned arrays are the caller's (never reused).
         """
-        y, nonzero = self._transduce(forces_N)
+        y, loaded = self._transduce(forces_N)
         st = self.state
-        if st.t_last is not None and t_s > st.t_last:
-            a, scale = self._step_scale(t_s - st.t_last)
-            z = self.rng.standard_normal((2, N_TAXELS, 3))
-            z *= scale  # noise std; drift innovation std
-            st.drift *= a
-            st.drift += z[1]
-        else:
-            z = self.rng.standard_normal((1, N_TAXELS, 3))
-            z *= self._step_scale(0.0)[1][:1]
+        dt = round(t_s - st.t_last, 9) if st.t_last is not None and t_s > st.t_last else 0.0
         st.t_last = t_s
-        c = self.baseline + st.drift
-        if nonzero:  # y == 0 adds nothing
-            c += self.sensitivity * y
-        c += z[0]
+        ah = self._ahead
+        if ah.i >= len(ah.noise):
+            st.drift = st.drift.copy()  # it may be a row of the buffers about to be refilled
+            ah.refill(self.rng)
+        i = ah.i
+        if ah.dt != dt:
+            if dt == self._last_dt:  # a new steady step: predict the rest of the block with it
+                self._predict(ah, dt)
+            else:  # an irregular step: this sample alone
+                self._step_one(ah, dt)
+        self._last_dt = dt
+        ah.i = i + 1
+        st.drift = ah.drift[i]
+        if not loaded:  # y == 0: the unloaded reading
+            if not ah.idle_at <= i < ah.idle_end:
+                self._idle(ah, i)
+            return ah.idle[i].copy(), ah.idle_N[i].copy()
+        c = y + ah.rest[i]
         np.rint(c, out=c)
-        np.maximum(c, 0, out=c)
-        np.minimum(c, 0xFFFF, out=c)
-        return c.astype(np.uint16)
+        np.clip(c, 0, 0xFFFF, out=c)
+        counts = c.astype(np.uint16)
+        c -= self.baseline
+        c /= self.nominal_sensitivity
+        return counts, c
 
-    def _step_scale(self, dt_s: float) -> tuple[float, np.ndarray]:
-        """Drift decay ``a = exp(-dt / tau)`` and the (2, 1, 3) std of the sample's normals: noise, then
-        the drift innovation ``sqrt(1 - a^2) drift_std`` (cached per step length and parameters)."""
+    def _predict(self, ah: _Ahead, dt_s: float) -> None:
+        """Fill the drift walk and the rest readings of the block's samples ``ah.i..`` assuming each
+        advances the time by ``dt_s`` s (from the current drift state)."""
+        i, prm = ah.i, self.params
+        if dt_s > 0:
+            a, s = self._drift_step(dt_s)
+            step = np.multiply(ah.bits[i:], s * UNIFORM_SCALE, out=ah.tmp[i:])  # innovations x their std
+            step -= s * (UNIFORM_SCALE * UNIFORM_MID)
+            d = self.state.drift
+            for k in range(i, len(ah.noise)):
+                d = np.multiply(d, a, out=ah.drift[k])
+                d += step[k - i]
+        else:
+            ah.drift[i:] = self.state.drift
+        rest = ah.rest[i:]
+        np.multiply(ah.noise[i:], [prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB], out=rest)
+        rest += self.baseline
+        rest += ah.drift[i:]
+        ah.dt, ah.idle_at, ah.idle_end = dt_s, 0, 0
+
+    def _step_one(self, ah: _Ahead, dt_s: float) -> None:
+        """The drift and rest reading of the block's sample ``ah.i`` alone, after a step of ``dt_s`` s;
+        the block's later samples are predicted again when the step is steady."""
+        i, prm = ah.i, self.params
+        d = ah.drift[i]
+        if dt_s > 0:
+            a, s = self._drift_step(dt_s)
+            np.multiply(ah.bits[i], s * UNIFORM_SCALE, out=d)
+            d -= s * (UNIFORM_SCALE * UNIFORM_MID)
+            d += a * self.state.drift
+        else:
+            d[:] = self.state.drift
+        rest = np.multiply(ah.noise[i], [prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB], out=ah.rest[i])
+        rest += self.baseline
+        rest += d
+        ah.dt, ah.idle_at, ah.idle_end = None, 0, 0
+
+    def _idle(self, ah: _Ahead, i: int) -> None:
+        """The unloaded readings (counts and N) of the block's sample ``i`` and, if they are predicted,
+        its later ones, from their rest readings."""
+        e = len(ah.noise) if ah.dt is not None else i + 1
+        c = np.rint(ah.rest[i:e], out=ah.tmp[i:e])
+        np.clip(c, 0, 0xFFFF, out=c)
+        ah.idle[i:e] = c
+        c -= self.baseline
+        np.divide(c, self.nominal_sensitivity, out=ah.idle_N[i:e])
+        ah.idle_at, ah.idle_end = i, e
+
+    def _drift_step(self, dt_s: float) -> tuple[float, np.ndarray]:
+        """Drift decay ``a = exp(-dt / tau)`` and the (3,) std of the drift innovation ``sqrt(1 - a^2)
+        drift_std`` per axis (cached per step length and parameters)."""
         prm = self.params
-        key = (dt_s, prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB, prm.drift_std_x_LSB,
-               prm.drift_std_y_LSB, prm.drift_std_z_LSB, prm.drift_tau_s)
-        cache = self._scale_cache
-        hit = cache.get(key)
+        key = (dt_s, prm.drift_std_x_LSB, prm.drift_std_y_LSB, prm.drift_std_z_LSB, prm.drift_tau_s)
+        hit = self._drift_cache.get(key)
         if hit is None:
-            a = np.exp(-dt_s / prm.drift_tau_s)
-            s = np.sqrt(1 - a * a)
-            scale = np.array([key[1:4], (s * prm.drift_std_x_LSB, s * prm.drift_std_y_LSB, s * prm.drift_std_z_LSB)])
-            if len(cache) > 256:
-                cache.clear()
-            hit = cache[key] = (a, scale[:, None, :])
+            a = float(np.exp(-dt_s / prm.drift_tau_s))
+            if len(self._drift_cache) > 256:
+                self._drift_cache.clear()
+            hit = self._drift_cache[key] = (a, np.sqrt(1 - a * a) * np.array(key[1:4]))
         return hit
 
     def to_newtons(self, counts: np.ndarray) -> np.ndarray:
