@@ -59,8 +59,15 @@ def test_demonstrator_is_deterministic_for_the_same_observations(hand):
 
 
 @pytest.mark.slow
-def test_box_at_90_succeeds():
-    s = run_sim_trial("corrugated_box", 90.0, 0, "demo").meta.success
+@pytest.mark.parametrize("obj, yaw_deg", [
+    ("corrugated_box", 90.0),
+    ("corrugated_box", 45.0),
+    ("sponge", 90.0),
+    ("stuffed_apple", None),  # a sphere that rolls: it must be caged between the hooked fingers and the thumb
+    ("pet_bottle_bag", 90.0),
+])
+def test_demonstrator_succeeds(obj, yaw_deg):
+    s = run_sim_trial(obj, yaw_deg, 0, "demo").meta.success
     assert s["success"], s
 
 
@@ -68,31 +75,6 @@ def test_box_at_90_succeeds():
 def test_early_table_retract_fails():
     s = run_sim_trial("corrugated_box", 90.0, 0, "demo", early_table_retract_tick=60).meta.success
     assert not s["held"] and not s["success"], s
-
-
-@pytest.mark.slow
-def test_box_at_45_succeeds():
-    s = run_sim_trial("corrugated_box", 45.0, 0, "demo").meta.success
-    assert s["success"], s
-
-
-@pytest.mark.slow
-def test_soft_sponge_succeeds():
-    s = run_sim_trial("sponge", 90.0, 0, "demo").meta.success
-    assert s["success"], s
-
-
-@pytest.mark.slow
-def test_stuffed_apple_succeeds():
-    # a sphere that rolls: it must be caged between the hooked fingers and the thumb
-    s = run_sim_trial("stuffed_apple", None, 0, "demo").meta.success
-    assert s["success"], s
-
-
-@pytest.mark.slow
-def test_soft_bag_at_90_succeeds():
-    s = run_sim_trial("pet_bottle_bag", 90.0, 0, "demo").meta.success
-    assert s["success"], s
 
 
 @pytest.mark.slow

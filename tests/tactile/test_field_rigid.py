@@ -5,11 +5,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from twin.tactile.field import ContactField, winkler_loads
+from twin.tactile.field import ContactField
 from twin.tactile.scenes import link_pose, make_box, make_sphere, module_frame, only_collide_with
 from twin.tactile.transducer import Transducer
 
-from _tactile_helpers import push, ref
+from _tactile_helpers import push, ref, winkler_loads
 
 MODULE = "10"  # index proximal, link_1.0, 4x4
 

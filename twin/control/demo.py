@@ -83,11 +83,11 @@ class DemoConfig:
     align_tol_deg: float = 6.0           # stop aligning when |yaw - 90°| <= this
     middle_band_deg: float = 10.0        # |yaw - 90°| below this: middle finger pulls
     max_align_pulls: int = 6
-    thumb_assist_m: float = 0.035        # after an alignment pull the thumb pushes the near face out this far
+    thumb_push_m: float = 0.035        # after an alignment pull the thumb pushes the near face out this far
                                          # (where it reaches; 0 = off)
-    thumb_assist_lever: tuple[float, float] = (0.3, 0.7)  # ... on the near face, this fraction of the half
+    thumb_push_lever: tuple[float, float] = (0.3, 0.7)  # ... on the near face, this fraction of the half
                                          # length from the centre (nearer the end its side knocks the end face)
-    thumb_assist_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
+    thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
@@ -200,7 +200,6 @@ class ScriptedDemonstrator:
         self._final_pull_planned = False
         self._push_due = False
         self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
-        self._last_cmd: np.ndarray | None = None
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -209,7 +208,6 @@ class ScriptedDemonstrator:
         q = np.asarray(obs.joint_pos_rad, dtype=np.float64)
         if self._q_rest is None:
             self._q_rest = self._straight(q)
-            self._last_cmd = q.copy()
         self._read_scene(obs)
         if not self.segments or t >= self.segments[-1].t1:
             self._plan(t, q, obs)
@@ -221,7 +219,6 @@ class ScriptedDemonstrator:
             ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
             cmd = target + ramp * seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
         cmd = self.spec.clip_joints(cmd)
-        self._last_cmd = cmd
         self.tick += 1
         return cmd
 
@@ -268,19 +265,21 @@ class ScriptedDemonstrator:
         pts = self._footprint()
         return float(pts[:, 2].max())
 
-    def near_face_x(self, y: float, band_m: float = 0.008) -> float | None:
-        """World x of the object's near (-x) boundary along the line y = ``y`` (None: the line misses it)."""
-        pts = self._footprint()
-        sel = np.abs(pts[:, 1] - y) <= band_m
-        return float(pts[sel, 0].min()) if sel.any() else None
-
-    def far_face_x(self, y: float, band_m: float = 0.008) -> float | None:
-        """World x of the object's far (+x) boundary along the line y = ``y`` (None: the line misses it)."""
+    def _face_x(self, y: float, band_m: float, far: bool) -> float | None:
         pts = self._footprint()
         sel = np.abs(pts[:, 1] - y) <= band_m
         if not sel.any():
             return None
-        return float(pts[sel, 0].max())
+        xs = pts[sel, 0]
+        return float(xs.max() if far else xs.min())
+
+    def near_face_x(self, y: float, band_m: float = 0.008) -> float | None:
+        """World x of the object's near (-x) boundary along the line y = ``y`` (None: the line misses it)."""
+        return self._face_x(y, band_m, far=False)
+
+    def far_face_x(self, y: float, band_m: float = 0.008) -> float | None:
+        """World x of the object's far (+x) boundary along the line y = ``y`` (None: the line misses it)."""
+        return self._face_x(y, band_m, far=True)
 
     # ------------------------------------------------------------------ kinematics
     def to_palm(self, p_world: np.ndarray) -> np.ndarray:
@@ -351,36 +350,25 @@ class ScriptedDemonstrator:
                 t = self._add(t, c.touch_hold_ticks, qt, qt, "touch-hold", lead=c.touch_lead_rad)
                 self._add(t, c.touch_lift_ticks, qt, self._q_rest, "lift", lead=1.0)
                 return
-            self.phase = "thumb"
-            self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
-        if self.phase == "thumb" and (not self.long or abs(self.yaw - 90.0) <= c.thumb_in_deg
-                                      or self.align_pulls >= c.max_align_pulls):
-            self._plan_thumb_stop(t, last)
             self.phase = "align" if self.long else "drag"
-            return
-        if (self.phase == "thumb" and self.align_pulls == 0 and c.near_end_stop_deg > 0
-                and self.yaw - 90.0 >= c.near_end_stop_deg):
-            # the near end lies on the thumb's (+y) side: the thumb waits behind it from the start, so
-            # the far-end pulls turn the object about that end and cannot sweep it under the palm
-            self._plan_thumb_stop(t, last, near_end=True)
-            self.phase = "align"
-            return
-        if t >= c.grasp_deadline_tick and self.phase in ("thumb", "align", "drag") and not self._final_pull_planned:
+            self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
+        if self.phase == "align" and self._stop is None:
+            err = self.yaw - 90.0
+            if abs(err) <= c.thumb_in_deg or self.align_pulls >= c.max_align_pulls:
+                self._plan_thumb_stop(t, last)
+                return
+            if self.align_pulls == 0 and c.near_end_stop_deg > 0 and err >= c.near_end_stop_deg:
+                # the near end lies on the thumb's (+y) side: the thumb waits behind it from the start, so
+                # the far-end pulls turn the object about that end and cannot sweep it under the palm
+                self._plan_thumb_stop(t, last, near_end=True)
+                return
+        if t >= c.grasp_deadline_tick and self.phase in ("align", "drag") and not self._final_pull_planned:
             self._note(t, "grasp deadline: final hooking pull")
             self.drag_pulls_done = max(self.drag_pulls_done, c.drag_pulls - 1)
-            if self.phase == "thumb":
-                self._plan_thumb_stop(t, last)
-                self.phase = "drag"
-                return
             self.phase = "drag"
-        if self.phase in ("align", "thumb"):
-            err = self.yaw - 90.0
-            if abs(err) <= c.align_tol_deg or self.align_pulls >= c.max_align_pulls:
+        if self.phase == "align":
+            if abs(self.yaw - 90.0) <= c.align_tol_deg or self.align_pulls >= c.max_align_pulls:
                 self._note(t, f"aligned at yaw {self.yaw:.1f}° after {self.align_pulls} pulls")
-                if self.phase == "thumb":
-                    self._plan_thumb_stop(t, last)
-                    self.phase = "drag"
-                    return
                 self.phase = "drag"
             else:
                 if self._push_due:
@@ -389,15 +377,14 @@ class ScriptedDemonstrator:
                         return
                 if self._plan_align_pull(t, last):
                     self.align_pulls += 1
-                    self._push_due = c.thumb_assist_m > 0
+                    self._push_due = c.thumb_push_m > 0
                     return
                 self._note(t, "no finger reaches behind the far face; dragging")
-                if self.phase == "thumb":
-                    self._plan_thumb_stop(t, last)
-                    self.phase = "drag"
-                    return
                 self.phase = "drag"
         if self.phase == "drag":
+            if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
+                self._plan_thumb_stop(t, last)
+                return
             final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop()
             if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
@@ -512,19 +499,9 @@ class ScriptedDemonstrator:
         c = self.config
         q_rest = self._rest_with_thumb(q_from)
         e, n = self._axes()
-        push = self._thumb_assist(e, n, q_rest)
-        if push is None:
-            return False
-        self._note(t, f"thumb pushes the near face out at yaw {self.yaw:.1f}°")
-        self._schedule_pull(t, q_from, q_rest, {"thumb": push}, False)
-        return True
-
-    def _thumb_assist(self, e: np.ndarray, n: np.ndarray, q_rest: np.ndarray):
-        """(q above, q at the near face, point, end point) of a thumb push along n, or None."""
-        c = self.config
         # the right thumb comes in from +y: where the near end lies on that side (yaw > 90°) its links
         # knock the end face, so it pushes at the centre (drift compensation only)
-        lo, hi = c.thumb_assist_lever if e[1] > 0 else c.thumb_assist_lever_thumb_side
+        lo, hi = c.thumb_push_lever if e[1] > 0 else c.thumb_push_lever_thumb_side
         for frac in np.linspace(hi, lo, 5):
             contact = self.obj_pose[:3] - n * self.size[1] / 2 - e * frac * self.size[0] / 2
             hook = contact - n * (c.thumb_gap_m + 0.008)
@@ -534,8 +511,10 @@ class ScriptedDemonstrator:
                 continue
             above = hook + np.array([0.0, 0.0, max(c.thumb_above_m, self._top_z() - hook[2] + 0.015)])
             q_above, _ = self.ik("thumb", above, q_hook)
-            return q_above, q_hook, hook, hook + n * c.thumb_assist_m
-        return None
+            self._note(t, f"thumb pushes the near face out at yaw {self.yaw:.1f}°")
+            self._schedule_pull(t, q_from, q_rest, {"thumb": (q_above, q_hook, hook, hook + n * c.thumb_push_m)}, False)
+            return True
+        return False
 
     def _schedule_pull(self, t: int, q_from: np.ndarray, q_rest: np.ndarray, hooks: dict, final: bool) -> None:
         """reach above the hooks -> lower onto them -> pull each tip straight to its end point (IK
@@ -563,10 +542,7 @@ class ScriptedDemonstrator:
         # arcs down through the object's far side and knocks it
         n_reach = 4
         reach = []
-        qr = np.array(q_from, dtype=np.float64)
-        for f in hooks:  # fingers not in the pull go straight (joint space: they stay high)
-            idx = list(FINGER_JOINTS[f])
-            qr[idx] = q_from[idx]
+        qr = np.array(q_from, dtype=np.float64)  # IK chain of the moving fingers
         starts = {f: self.tip_world(q_from, f) for f in hooks}
         goals = {f: self.tip_world(q_above, f) for f in hooks}
         for k in range(1, n_reach + 1):
@@ -579,7 +555,7 @@ class ScriptedDemonstrator:
             reach.append(qk)
         reach[-1] = q_above
         prev = np.array(q_from, dtype=np.float64)
-        for k, w in enumerate(reach):
+        for w in reach:
             t = self._add(t, self._ticks(c.reach_ticks / n_reach), prev, w, "reach", lead=1.0)
             prev = w
         t = self._add(t, self._ticks(c.lower_ticks), q_above, q_hook, "lower", lead=0.2)
@@ -587,7 +563,6 @@ class ScriptedDemonstrator:
         for w in ways:
             t = self._add(t, self._ticks(c.drag_ticks / n_way), prev, w, "pull")
             prev = w
-        self._pull_fingers = tuple(hooks)
         if final:
             return
         t = self._add(t, self._ticks(c.release_ticks // 2), prev, q_up, "release", lead=1.0)
@@ -649,7 +624,7 @@ class ScriptedDemonstrator:
         q_via, _ = self.ik("thumb", np.asarray(c.thumb_via_m, dtype=np.float64), q)
         q_above, _ = self.ik("thumb", above, q_via)
         q_stop, err = self.ik("thumb", stop, q_above)
-        self._stop, self._q_thumb_stop = stop, q_stop[12:16].copy()
+        self._stop = stop
         self._note(t, f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m, "
                       f"IK residual {1e3 * err:.1f} mm")
         n = self._ticks(c.thumb_above_ticks)

@@ -117,7 +117,8 @@ class _RigidStick:
 
 
 def _quat_rot(q) -> np.ndarray:
-    return np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+    """(3, 3) rotation of one quaternion (x, y, z, w)."""
+    return np.array(_rot_tuple(q)).reshape(3, 3)
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -133,10 +134,7 @@ def _rot_tuple(q) -> tuple[float, ...]:
     """Row-major 3x3 rotation (9,) of one quaternion (x, y, z, w) in plain floats (PyBullet's
     ``getMatrixFromQuaternion``: double precision, three times cheaper than the Python formula of
     :func:`quat_to_rot`; the hot path converts a few poses per sample)."""
-    return _matrix_from_quaternion(q)
-
-
-_matrix_from_quaternion = p.getMatrixFromQuaternion
+    return p.getMatrixFromQuaternion(q)
 
 
 def _qmul(a, b) -> tuple[float, float, float, float]:
@@ -261,27 +259,6 @@ def _box_sdf(half: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def sdf_shape(shape: _Shape, pts: np.ndarray) -> np.ndarray | None:
     """Signed distance (...,) m (< 0 inside) of (..., 3) points in the shape frame; None if not analytic."""
     return sdf_geom(shape.geom, shape.dims, pts)
-
-
-def winkler_depth(gaps: np.ndarray, force: float, k: float) -> float:
-    """Depth d0 with sum(k * max(0, d0 - gaps)) = force (gaps (n,) m, shifted so min = 0)."""
-    g = np.sort(gaps)
-    m = np.arange(1, len(g) + 1)
-    d0 = (force / k + np.cumsum(g)) / m  # depth if the m smallest gaps are loaded
-    nxt = np.append(g[1:], np.inf)
-    ok = (d0 > g) & (d0 <= nxt)
-    return float(d0[np.argmax(ok)] if ok.any() else d0[-1])
-
-
-def winkler_loads(gaps: np.ndarray, force: float, k: float) -> np.ndarray:
-    """Per-taxel loads (n,) N of a Winkler skin pressed by ``force`` N with surface gaps (n,) m."""
-    if force <= 0 or len(gaps) == 0:
-        return np.zeros_like(gaps)
-    g = gaps - gaps.min()
-    d0 = winkler_depth(g, force, k)
-    load = k * np.maximum(0.0, d0 - g)
-    s = load.sum()
-    return load * (force / s) if s > 0 else load
 
 
 def shape_link(client_id: int, body_id: int) -> int:
@@ -654,7 +631,7 @@ class ContactField:
                 pos, orn = p.getLinkState(rigid[j].body_id, g.link, computeForwardKinematics=1, physicsClientId=cid)[:2]
             if g.frame is not None:
                 pos, orn = _compose(pos, orn, *g.frame)
-            r = _matrix_from_quaternion(orn)
+            r = _rot_tuple(orn)
             inv[j] = (pos, (r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8]))
         lp = {}
         if plan.child_links:
@@ -668,7 +645,7 @@ class ContactField:
         for key, j, l in zip(keys, plan.seg_body, plan.seg_links):
             bp, ir = inv[j]
             (px, py, pz), lo = lp[l]
-            r = _matrix_from_quaternion(lo)
+            r = _rot_tuple(lo)
             fx, fy, fz, fn, nx, ny, nz = acc[key]
             c = -1.0 / max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)  # n_c: from the hand into the object
             c2 = 1.0 / (fn * kt)  # F / (Fn ks): times the ks-scaled shear axes gives F . s / Fn
