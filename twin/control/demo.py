@@ -90,6 +90,10 @@ class DemoConfig:
     thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
+    pin_depth_m: float = 0.0             # soft long objects: a free finger presses the object's top centre down
+                                         # this far below the top during an alignment pull (0 = off)
+    pin_soft_only: bool = True
+    near_end_stop_frac: float = 1.0      # ... on the line this far from the centre toward the near end (1 = at it)
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
     thumb_in_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
     # --- drag (phase 3)
@@ -108,9 +112,17 @@ class DemoConfig:
     thumb_max_x_m: float = 0.015
     thumb_above_m: float = 0.045         # approach height above the pinch point
     thumb_via_m: tuple[float, float, float] = (-0.03, 0.09, 0.085)  # high point the thumb swings in through
-    thumb_y_range_m: tuple[float, float] = (-0.02, 0.09)  # where the thumb can oppose (world y; IK-checked)
+    thumb_entry_low: bool = True         # behind the near end (yaw > 90°) or for a tall object the thumb comes in
+                                         # low from behind (else high: its links hang below the tip)
+    thumb_low_entry_height_m: float = 0.055  # ... tall: the object's top above the table more than this
+    thumb_entry_lift_m: float = 0.015    # ... this far above the stop
+    thumb_entry_back_m: float = 0.03     # ... this far behind it (-x), where it reaches
+    thumb_recentre_m: float = 0.03       # before the drag, a waiting thumb this far off the object's centre line moves
+    thumb_clear_m: float = 0.03          # the thumb tip passes at least this far above the object's top
+    thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
     finger_lift_m: float = 0.01          # ... and up
+    squeeze_boost_max: float = 1.5       # fingers balancing an off-centre pinch squeeze up to this much more
     thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
     # --- force / speed
     lead_rad: float = 0.35               # max leader-follower lead per joint during pulls (hard)
@@ -200,6 +212,7 @@ class ScriptedDemonstrator:
         self._final_pull_planned = False
         self._push_due = False
         self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
+        self._recentred = False
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -238,9 +251,8 @@ class ScriptedDemonstrator:
         self.nodes = None if pr.object_nodes_m is None else np.asarray(pr.object_nodes_m, dtype=np.float64)
 
     def _footprint(self) -> np.ndarray:
-        """(N, 3) points of the object's surface (world m): FEM nodes, or a sampled box/sphere."""
-        if self.nodes is not None:
-            return self.nodes
+        """(N, 3) points of the object's surface (world m): a box/sphere sampled at the object's pose,
+        plus the FEM nodes of a soft object (a coarse mesh alone leaves gaps along a face line)."""
         R = quat_to_matrix(self.obj_pose[3:])
         h = self.size / 2
         g = np.linspace(-1, 1, 9)
@@ -251,7 +263,8 @@ class ScriptedDemonstrator:
         else:
             xx, yy, zz = np.meshgrid(g, g, np.array([-1.0, 0.0, 1.0]), indexing="ij")
             pts = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * h
-        return self.obj_pose[:3] + pts @ R.T
+        pts = self.obj_pose[:3] + pts @ R.T
+        return pts if self.nodes is None else np.concatenate([pts, self.nodes], 0)
 
     def _pull_height(self, h_m: float | None = None) -> float:
         """Height (m above the table) for a tip pulling or pinching the object: ``h_m`` (default
@@ -385,6 +398,11 @@ class ScriptedDemonstrator:
             if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
                 self._plan_thumb_stop(t, last)
                 return
+            if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m:
+                # it waited behind the near end while the object turned: move it to the centre line for the pinch
+                self._recentred = True
+                self._plan_thumb_stop(t, last, low=True)
+                return
             final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop()
             if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
@@ -476,8 +494,18 @@ class ScriptedDemonstrator:
         if self._stop is not None:  # turning about the near end on the thumb: pull straight in (no lateral drift)
             d = (1.0 - c.stopped_pull_x) * d + c.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
         end = hook + d / max(np.linalg.norm(d), 1e-9) * c.align_pull_length_m
-        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length)")
-        self._schedule_pull(t, q_from, q_rest, {f: (q_above, q_hook, hook, end)}, False)
+        hooks = {f: (q_above, q_hook, hook, end)}
+        if c.pin_depth_m > 0 and (self.soft or not c.pin_soft_only):
+            pin_f = "middle" if f != "middle" else ("index" if err < 0 else "ring")
+            pin = self.obj_pose[:3].copy()
+            pin[2] = self._top_z() - c.pin_depth_m
+            q_pin, res = self.ik(pin_f, pin, q_rest)
+            if res <= c.max_reach_error_m:
+                q_pa, _ = self.ik(pin_f, pin + np.array([0.0, 0.0, c.approach_height_m + c.pin_depth_m]), q_rest)
+                hooks[pin_f] = (q_pa, q_pin, pin, pin)
+        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length)"
+                      + (" pinned" if len(hooks) > 1 else ""))
+        self._schedule_pull(t, q_from, q_rest, hooks, False)
         return True
 
     def _axes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -591,9 +619,9 @@ class ScriptedDemonstrator:
         """
         c = self.config
         y0 = float(self.obj_pose[1])
-        if near_end:  # the line through the object's nearest (-x) point
+        if near_end:  # toward the line through the object's nearest (-x) point
             pts = self._footprint()
-            y0 = float(pts[np.argmin(pts[:, 0]), 1])
+            y0 += c.near_end_stop_frac * (float(pts[np.argmin(pts[:, 0]), 1]) - y0)
         ys = sorted({float(np.clip(y0 + d, *c.thumb_y_range_m)) for d in np.arange(-0.06, 0.061, 0.02)},
                     key=lambda y: (abs(y - y0), -y))
         for y in ys:
@@ -614,23 +642,96 @@ class ScriptedDemonstrator:
         _, res = self.ik("thumb", p, q)
         return p, near, res
 
-    def _plan_thumb_stop(self, t: int, q_from: np.ndarray, near_end: bool = False) -> None:
+    def _plan_thumb_stop(self, t: int, q_from: np.ndarray, near_end: bool = False, low: bool = False) -> None:
         """Swing the thumb in high (clear of the object) and lower it just behind the near face: a
         backstop the drag pulls the object against, and the pinch's opposing digit."""
         c = self.config
         q = np.array(q_from, dtype=np.float64)
         stop, near, _ = self._thumb_spot(q, near_end)
-        above = stop + np.array([0.0, 0.0, c.thumb_above_m])
-        q_via, _ = self.ik("thumb", np.asarray(c.thumb_via_m, dtype=np.float64), q)
+        # clear of the object's top by the tip radius and a margin (its links hang lower than the tip)
+        clear_z = self._top_z() + c.thumb_clear_m
+        above = stop + np.array([0.0, 0.0, max(c.thumb_above_m, clear_z - stop[2])])
+        via = np.asarray(c.thumb_via_m, dtype=np.float64).copy()
+        via[2] = max(via[2], clear_z + 0.01)
+        q_via, _ = self.ik("thumb", via, q)
         q_above, _ = self.ik("thumb", above, q_via)
         q_stop, err = self.ik("thumb", stop, q_above)
+        n = self._ticks(c.thumb_above_ticks)
+        if low or c.thumb_entry_low and (near_end or self._top_z() - self.table_z > c.thumb_low_entry_height_m):
+            # low from behind: down outside the object (+y), then along a line behind the near face, then
+            # forward onto the stop (the thumb hangs below the palm: over a tall object its links touch it)
+            self._stop = stop
+            self._note(t, f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m"
+                          " (low entry)")
+            p0 = self.tip_world(q, "thumb")
+            z_e = stop[2] + c.thumb_entry_lift_m
+            xb = stop[0] - c.thumb_entry_back_m
+            while xb < stop[0] - 0.005 and self.ik("thumb", np.array([xb, stop[1], z_e]), q)[1] > c.max_reach_error_m:
+                xb += 0.005
+            pts = [np.array([min(p0[0], xb), p0[1], z_e]), np.array([xb, stop[1], z_e]), stop]
+            t = self._tip_path(t, q, "thumb", pts, n + self._ticks(c.thumb_lower_ticks), "thumb-in")
+            return
         self._stop = stop
         self._note(t, f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m, "
                       f"IK residual {1e3 * err:.1f} mm")
-        n = self._ticks(c.thumb_above_ticks)
         t = self._add(t, n // 2, q, q_via, "thumb-up", lead=1.0)
-        t = self._add(t, n - n // 2, q_via, q_above, "thumb-in", lead=1.0)
+        # in along a straight tip line (IK waypoints): a joint-space sweep dips the thumb into the object
+        p_via, prev, n_in = self.tip_world(q_via, "thumb"), q_via, 4
+        for k in range(1, n_in + 1):
+            qk = q_above if k == n_in else self.ik("thumb", p_via + (above - p_via) * k / n_in, prev)[0]
+            t = self._add(t, (n - n // 2) // n_in if k < n_in else (n - n // 2) - ((n - n // 2) // n_in) * (n_in - 1),
+                          prev, qk, "thumb-in", lead=1.0)
+            prev = qk
         self._add(t, self._ticks(c.thumb_lower_ticks), q_above, q_stop, "thumb-down", lead=0.3)
+
+    def _tip_path(self, t: int, q_from: np.ndarray, finger: str, points: list[np.ndarray], ticks: int, tag: str,
+                  per_leg: int = 3) -> int:
+        """Move ``finger``'s tip along the polyline ``points`` (world m) from where it is, as IK waypoints
+        (``per_leg`` per leg) spread over ``ticks``; returns the end tick."""
+        prev = np.array(q_from, dtype=np.float64)
+        start = self.tip_world(prev, finger)
+        legs = [(a, b) for a, b in zip([start] + points[:-1], points)]
+        n_way = len(legs) * per_leg
+        k = 0
+        for a, b in legs:
+            for i in range(1, per_leg + 1):
+                qk, _ = self.ik(finger, a + (b - a) * i / per_leg, prev)
+                k += 1
+                dur = ticks * k // n_way - ticks * (k - 1) // n_way
+                t = self._add(t, dur, prev, qk, tag, lead=1.0 if k < n_way else 0.3)
+                prev = qk
+        return t
+
+    def _squeeze_weights(self, q: np.ndarray) -> dict[str, float]:
+        """Per-finger squeeze scale in [0, 1] so that the hooked fingers' pull (-x, on the far face) acts on
+        the thumb's line y: unbalanced, the pinch is a couple that turns a long object in the hand.
+        Fingers whose tips are not down at the object (above its top) get 1 (they touch nothing)."""
+        w = {f: 1.0 for f in FINGERS}
+        if self._stop is None or not self.long:
+            return w
+        y_t = float(self._stop[1])
+        ys = {f: float(self.tip_world(q, f)[1]) for f in FINGERS if self.tip_world(q, f)[2] < self._top_z()}
+        for _ in range(2 * len(ys)):
+            tot = sum(w[f] for f in ys)
+            if tot <= 0:
+                break
+            err = sum(w[f] * ys[f] for f in ys) / tot - y_t
+            if abs(err) < 0.003:
+                break
+            side = [f for f in ys if (ys[f] - y_t) * err > 0 and w[f] > 0]
+            if not side:
+                break
+            f = max(side, key=lambda g: abs(ys[g] - y_t))  # take weight off the finger furthest on that side
+            # the weight that puts the centroid on y_t: sum_{g != f} w_g (y_g - y_t) + w_f (y_f - y_t) = 0
+            rest = sum(w[g] * (ys[g] - y_t) for g in ys if g != f)
+            w[f] = float(np.clip(-rest / (ys[f] - y_t), 0.0, 1.0))
+        # the balanced fingers make up the lost grip force, up to squeeze_boost_max each
+        tot = sum(w[f] for f in ys)
+        if ys and tot > 0:
+            k = min(len(ys) / tot, self.config.squeeze_boost_max)
+            for f in ys:
+                w[f] *= k
+        return w
 
     def _plan_grasp(self, t: int, q_from: np.ndarray) -> None:
         """Pinch: the fingers stay hooked behind the far face and the thumb waits behind the near face;
@@ -638,15 +739,17 @@ class ScriptedDemonstrator:
         c = self.config
         q = np.array(q_from, dtype=np.float64)
         sq = np.zeros(16)
+        w = self._squeeze_weights(q)
         for f in FINGERS:  # overshoot of each hooked tip toward the palm and up
             tip = self.tip_world(q, f)
-            qf, _ = self.ik(f, tip + np.array([-c.finger_squeeze_m, 0.0, c.finger_lift_m]), q)
+            qf, _ = self.ik(f, tip + w[f] * np.array([-c.finger_squeeze_m, 0.0, c.finger_lift_m]), q)
             idx = list(FINGER_JOINTS[f])
             sq[idx] = qf[idx] - q[idx]
         if self._stop is not None:
             q_in, _ = self.ik("thumb", self._stop + np.array([c.thumb_squeeze_m, 0.0, 0.0]), q)
             sq[12:16] = q_in[12:16] - q[12:16]
-        self._note(t, f"pinch at yaw {self.yaw:.1f}°, object x {self.obj_pose[0]:.3f} m, "
+        self._note(t, f"pinch at yaw {self.yaw:.1f}°, object x {self.obj_pose[0]:.3f} m, squeeze "
+                      + ", ".join(f"{f} {w[f]:.2f}" for f in FINGERS) + ", "
                       f"near face {float(self._footprint()[:, 0].min()):.3f} m")
         t = self._add(t, self._ticks(c.squeeze_ticks), q, q, "squeeze", squeeze=sq)
         self._add(t, 10_000, q, q, "hold", squeeze=sq)
