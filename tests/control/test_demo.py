@@ -62,6 +62,7 @@ def test_demonstrator_is_deterministic_for_the_same_observations(hand):
 @pytest.mark.parametrize("obj, yaw_deg", [
     ("corrugated_box", 90.0),
     ("corrugated_box", 45.0),
+    ("corrugated_box", 135.0),  # near end on the thumb's side: thumb waits behind it, then re-centres; balanced pinch
     ("sponge", 90.0),
     ("stuffed_apple", None),  # a sphere that rolls: it must be caged between the hooked fingers and the thumb
     ("pet_bottle_bag", 90.0),
@@ -92,3 +93,4 @@ def test_box_at_45_is_turned_toward_the_palm_axis():
     assert any(n.startswith("align pull with index") for n in notes), notes  # the paper's finger for 45°
     assert any(n.startswith("thumb pushes the near face out") for n in notes), notes
     assert abs(yaw_end - 90.0) < 25.0, (yaw_end, notes)  # from 45° ± 3° at the start
+

@@ -17,12 +17,18 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    turns the object about its near end, which sweeps it toward the palm; so after each pull the
    thumb pushes the near face back out (where it reaches: yaw < 90°), and when the near end lies on
    the thumb's side (yaw > 90°) the thumb waits behind it from the start.
-3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop; index +
-   middle + ring hook the far face together and pull the object onto it (``drag_pulls`` at most;
-   none if it is already there); the three tips form a straight edge that squares the face.
+3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
+   that waited behind the near end first moves to the object's centre line); index + middle + ring
+   hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is
+   already there); the three tips form a straight edge that squares the face.
 4. ``grasp``  - a pinch: the fingers stay hooked behind the far face, the thumb behind the near
    face, and both get a leader overshoot past the faces (the PD law turns it into squeeze force),
-   held to the end of the trial.
+   held to the end of the trial. On a long object the finger squeezes are scaled so that their
+   pull acts on the thumb's line (an off-centre pinch is a couple that turns the object).
+
+The thumb hangs below the palm: swung in high, its distal link passes ~3 cm below its tip, over
+the top of a tall object. So behind a near end, for tall objects and when it moves to the centre
+line, it comes in low along a line behind the near face (``thumb_entry_low``).
 
 Soft objects use a smaller leader lead while pulling (weaker force: ``soft_lead_scale``) and slower
 motions (``soft_time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
@@ -90,9 +96,6 @@ class DemoConfig:
     thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
-    pin_depth_m: float = 0.0             # soft long objects: a free finger presses the object's top centre down
-                                         # this far below the top during an alignment pull (0 = off)
-    pin_soft_only: bool = True
     near_end_stop_frac: float = 1.0      # ... on the line this far from the centre toward the near end (1 = at it)
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
     thumb_in_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
@@ -122,6 +125,7 @@ class DemoConfig:
     thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
     finger_lift_m: float = 0.01          # ... and up
+    squeeze_balance: bool = True         # long objects: scale the finger squeezes so they pull on the thumb's line
     squeeze_boost_max: float = 1.5       # fingers balancing an off-centre pinch squeeze up to this much more
     thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
     # --- force / speed
@@ -494,18 +498,8 @@ class ScriptedDemonstrator:
         if self._stop is not None:  # turning about the near end on the thumb: pull straight in (no lateral drift)
             d = (1.0 - c.stopped_pull_x) * d + c.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
         end = hook + d / max(np.linalg.norm(d), 1e-9) * c.align_pull_length_m
-        hooks = {f: (q_above, q_hook, hook, end)}
-        if c.pin_depth_m > 0 and (self.soft or not c.pin_soft_only):
-            pin_f = "middle" if f != "middle" else ("index" if err < 0 else "ring")
-            pin = self.obj_pose[:3].copy()
-            pin[2] = self._top_z() - c.pin_depth_m
-            q_pin, res = self.ik(pin_f, pin, q_rest)
-            if res <= c.max_reach_error_m:
-                q_pa, _ = self.ik(pin_f, pin + np.array([0.0, 0.0, c.approach_height_m + c.pin_depth_m]), q_rest)
-                hooks[pin_f] = (q_pa, q_pin, pin, pin)
-        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length)"
-                      + (" pinned" if len(hooks) > 1 else ""))
-        self._schedule_pull(t, q_from, q_rest, hooks, False)
+        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length)")
+        self._schedule_pull(t, q_from, q_rest, {f: (q_above, q_hook, hook, end)}, False)
         return True
 
     def _axes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -665,10 +659,17 @@ class ScriptedDemonstrator:
                           " (low entry)")
             p0 = self.tip_world(q, "thumb")
             z_e = stop[2] + c.thumb_entry_lift_m
-            xb = stop[0] - c.thumb_entry_back_m
-            while xb < stop[0] - 0.005 and self.ik("thumb", np.array([xb, stop[1], z_e]), q)[1] > c.max_reach_error_m:
-                xb += 0.005
-            pts = [np.array([min(p0[0], xb), p0[1], z_e]), np.array([xb, stop[1], z_e]), stop]
+            pts = []
+            for k, y in enumerate(np.linspace(p0[1], stop[1], 5)):
+                # behind the near face along this y line (as far back as the thumb reaches, no further in
+                # than the stop's own line), or where it already is where the line misses the object
+                near = self.near_face_x(float(y), band_m=0.02)
+                x = min(p0[0], stop[0]) if near is None else min(near, stop[0] + c.thumb_entry_back_m) \
+                    - c.thumb_entry_back_m
+                while x < stop[0] - 0.005 and self.ik("thumb", np.array([x, y, z_e]), q)[1] > c.max_reach_error_m:
+                    x += 0.005
+                pts.append(np.array([x, y, z_e]))
+            pts.append(stop)
             t = self._tip_path(t, q, "thumb", pts, n + self._ticks(c.thumb_lower_ticks), "thumb-in")
             return
         self._stop = stop
@@ -707,7 +708,7 @@ class ScriptedDemonstrator:
         the thumb's line y: unbalanced, the pinch is a couple that turns a long object in the hand.
         Fingers whose tips are not down at the object (above its top) get 1 (they touch nothing)."""
         w = {f: 1.0 for f in FINGERS}
-        if self._stop is None or not self.long:
+        if self._stop is None or not self.long or not self.config.squeeze_balance:
             return w
         y_t = float(self._stop[1])
         ys = {f: float(self.tip_world(q, f)[1]) for f in FINGERS if self.tip_world(q, f)[2] < self._top_z()}
