@@ -637,12 +637,35 @@ class ScriptedDemonstrator:
         return p, near, res
 
     def _plan_thumb_stop(self, t: int, q_from: np.ndarray, near_end: bool = False, low: bool = False) -> None:
-        """Swing the thumb in high (clear of the object) and lower it just behind the near face: a
-        backstop the drag pulls the object against, and the pinch's opposing digit."""
+        """Bring the thumb tip just behind the near face: a backstop the drag pulls the object against,
+        and the pinch's opposing digit. ``low`` (or a tall object, or ``near_end``): in along a line
+        behind the near face; else high through ``thumb_via_m``, then down onto the spot."""
         c = self.config
         q = np.array(q_from, dtype=np.float64)
         stop, near, _ = self._thumb_spot(q, near_end)
-        # clear of the object's top by the tip radius and a margin (its links hang lower than the tip)
+        self._stop = stop
+        n = self._ticks(c.thumb_above_ticks)
+        where = f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m"
+        if low or c.thumb_entry_low and (near_end or self._top_z() - self.table_z > c.thumb_low_entry_height_m):
+            # the thumb hangs below the palm (over a tall object its links touch it): from where it is, along
+            # y lines behind the near face, just above the stop's height, then forward onto the stop
+            self._note(t, where + " (low entry)")
+            p0 = self.tip_world(q, "thumb")
+            z_e = stop[2] + c.thumb_entry_lift_m
+            pts = []
+            for y in np.linspace(p0[1], stop[1], 5):
+                # as far back as the thumb reaches, no further in than the stop's own line; where the line
+                # misses the object, no further in than where the thumb is
+                face = self.near_face_x(float(y), band_m=0.02)
+                x = min(p0[0], stop[0]) if face is None else min(face, stop[0] + c.thumb_entry_back_m) \
+                    - c.thumb_entry_back_m
+                while x < stop[0] - 0.005 and self.ik("thumb", np.array([x, y, z_e]), q)[1] > c.max_reach_error_m:
+                    x += 0.005
+                pts.append(np.array([x, y, z_e]))
+            pts.append(stop)
+            self._tip_path(t, q, "thumb", pts, n + self._ticks(c.thumb_lower_ticks), "thumb-in")
+            return
+        # high: clear of the object's top by thumb_clear_m (its links hang lower than the tip)
         clear_z = self._top_z() + c.thumb_clear_m
         above = stop + np.array([0.0, 0.0, max(c.thumb_above_m, clear_z - stop[2])])
         via = np.asarray(c.thumb_via_m, dtype=np.float64).copy()
@@ -650,31 +673,7 @@ class ScriptedDemonstrator:
         q_via, _ = self.ik("thumb", via, q)
         q_above, _ = self.ik("thumb", above, q_via)
         q_stop, err = self.ik("thumb", stop, q_above)
-        n = self._ticks(c.thumb_above_ticks)
-        if low or c.thumb_entry_low and (near_end or self._top_z() - self.table_z > c.thumb_low_entry_height_m):
-            # low from behind: down outside the object (+y), then along a line behind the near face, then
-            # forward onto the stop (the thumb hangs below the palm: over a tall object its links touch it)
-            self._stop = stop
-            self._note(t, f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m"
-                          " (low entry)")
-            p0 = self.tip_world(q, "thumb")
-            z_e = stop[2] + c.thumb_entry_lift_m
-            pts = []
-            for k, y in enumerate(np.linspace(p0[1], stop[1], 5)):
-                # behind the near face along this y line (as far back as the thumb reaches, no further in
-                # than the stop's own line), or where it already is where the line misses the object
-                near = self.near_face_x(float(y), band_m=0.02)
-                x = min(p0[0], stop[0]) if near is None else min(near, stop[0] + c.thumb_entry_back_m) \
-                    - c.thumb_entry_back_m
-                while x < stop[0] - 0.005 and self.ik("thumb", np.array([x, y, z_e]), q)[1] > c.max_reach_error_m:
-                    x += 0.005
-                pts.append(np.array([x, y, z_e]))
-            pts.append(stop)
-            t = self._tip_path(t, q, "thumb", pts, n + self._ticks(c.thumb_lower_ticks), "thumb-in")
-            return
-        self._stop = stop
-        self._note(t, f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m, "
-                      f"IK residual {1e3 * err:.1f} mm")
+        self._note(t, where + f", IK residual {1e3 * err:.1f} mm")
         t = self._add(t, n // 2, q, q_via, "thumb-up", lead=1.0)
         # in along a straight tip line (IK waypoints): a joint-space sweep dips the thumb into the object
         p_via, prev, n_in = self.tip_world(q_via, "thumb"), q_via, 4
