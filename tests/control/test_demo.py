@@ -94,3 +94,34 @@ def test_box_at_45_is_turned_toward_the_palm_axis():
     assert any(n.startswith("thumb pushes the near face out") for n in notes), notes
     assert abs(yaw_end - 90.0) < 25.0, (yaw_end, notes)  # from 45° ± 3° at the start
 
+
+
+@pytest.mark.slow
+def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
+    # Bullet's Neo-Hookean damping also brakes rigid-body rotation: with the bag's old damping (0.05) one
+    # far-end alignment pull turned the FEM bag 3.4° where a rigid body of the same size turned 14.6°
+    from twin.backends.sim import SimBackend
+    from twin.control.loop import run_episode
+    from twin.control.tasks import build_scene
+    from twin.assets import asset_path
+
+    rigid = tmp_path / "pet_bottle_bag_rigid.toml"
+    text = asset_path("objects", "pet_bottle_bag.toml").read_text()
+    rigid.write_text(text.split("[soft_params]")[0].replace("soft = true", "soft = false"))
+    cfg = dict(touch_finger_rad=(0.2, 0.05, 0.0), near_end_stop_deg=0.0, thumb_push_m=0.0, max_align_pulls=1)
+    turn = {}
+    for name in ("pet_bottle_bag", str(rigid)):
+        with SimBackend() as b:
+            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(**cfg))
+            yaws = {}
+
+            def on_tick(k, obs, cmd):
+                if k in (40, 112):
+                    yaws[k] = object_yaw_deg(obs.privileged.object_pose[3:])
+
+            scene = build_scene(name, 45.0, 0, {"scene": {"offset_m": [-0.03, 0.0]}})
+            run_episode(b, ctrl, 113, seed=0, scene=scene, on_tick=on_tick)
+        assert any(n.startswith("align pull") for _, _, n in ctrl.log), ctrl.log
+        turn[name] = yaws[112] - yaws[40]
+    assert turn[str(rigid)] > 8.0, turn
+    assert turn["pet_bottle_bag"] > 0.6 * turn[str(rigid)], turn
