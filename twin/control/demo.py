@@ -16,7 +16,7 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    paper's choice (yaw < 90°: index, yaw > 90°: ring ("little"), near 90°: middle). A far-end pull
    turns the object about its near end, which sweeps it toward the palm; so after each pull the
    thumb pushes the near face back out (where it reaches: yaw < 90°), and when the near end lies on
-   the thumb's side (yaw > 90°) the thumb waits behind it from the start.
+   the thumb's side (yaw > 90°) the thumb waits behind it, placed there before the touch.
 3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
    that waited behind the near end first moves to the object's centre line); index + middle + ring
    hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is
@@ -96,6 +96,7 @@ class DemoConfig:
     thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
+    near_end_stop_first: bool = True     # ... and takes that place before the touch (the touch draws the object in)
     near_end_stop_frac: float = 1.0      # ... on the line this far from the centre toward the near end (1 = at it)
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
     thumb_in_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
@@ -217,6 +218,7 @@ class ScriptedDemonstrator:
         self._push_due = False
         self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
         self._recentred = False
+        self._touch_planned = False
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -358,14 +360,22 @@ class ScriptedDemonstrator:
         c = self.config
         last = self.segments[-1].q1 if self.segments else q
         if self.phase == "touch":
-            if not self.segments:
-                t = self._add(t, c.touch_start_tick, q, self._q_rest, "settle", lead=1.0)
-                qt = self._q_rest.copy()
+            if (not self.segments and c.near_end_stop_first and self.long and c.near_end_stop_deg > 0
+                    and self.yaw - 90.0 >= c.near_end_stop_deg):
+                # the near end lies on the thumb's side: the thumb takes its place behind it before the
+                # touch, while the object still lies where it was put (the touch draws it toward the palm)
+                self._plan_thumb_stop(t, q, near_end=True)
+                return
+            if not self._touch_planned:
+                self._touch_planned = True
+                rest = self._rest_with_thumb(last)
+                t = self._add(t, c.touch_start_tick, last, rest, "settle", lead=1.0)
+                qt = rest.copy()
                 for f in FINGERS:  # lower the (almost straight) fingers about their base joints
                     qt[list(FINGER_JOINTS[f][1:])] = c.touch_finger_rad
-                t = self._add(t, c.touch_lower_ticks, self._q_rest, qt, "touch", lead=c.touch_lead_rad)
+                t = self._add(t, c.touch_lower_ticks, rest, qt, "touch", lead=c.touch_lead_rad)
                 t = self._add(t, c.touch_hold_ticks, qt, qt, "touch-hold", lead=c.touch_lead_rad)
-                self._add(t, c.touch_lift_ticks, qt, self._q_rest, "lift", lead=1.0)
+                self._add(t, c.touch_lift_ticks, qt, rest, "lift", lead=1.0)
                 return
             self.phase = "align" if self.long else "drag"
             self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
@@ -403,10 +413,14 @@ class ScriptedDemonstrator:
                 self._plan_thumb_stop(t, last)
                 return
             if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m:
-                # it waited behind the near end while the object turned: move it to the centre line for the pinch
+                # it waited behind the near end while the object turned: move it to the centre line for the
+                # pinch, if it reaches behind the near face there (else it would land on the object)
                 self._recentred = True
-                self._plan_thumb_stop(t, last, low=True)
-                return
+                spot, near, res = self._thumb_spot(last)
+                if res <= c.max_reach_error_m and spot[0] <= near - c.thumb_gap_m + 0.003:
+                    self._plan_thumb_stop(t, last, low=True)
+                    return
+                self._note(t, "the thumb does not reach behind the near face on the centre line; it stays")
             final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop()
             if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
