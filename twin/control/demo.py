@@ -97,7 +97,6 @@ class DemoConfig:
                                          # side (yaw > 90°)
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
     near_end_stop_first: bool = True     # ... and takes that place before the touch (the touch draws the object in)
-    near_end_stop_frac: float = 1.0      # ... on the line this far from the centre toward the near end (1 = at it)
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
     thumb_in_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
     # --- drag (phase 3)
@@ -219,6 +218,7 @@ class ScriptedDemonstrator:
         self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
         self._recentred = False
         self._touch_planned = False
+        self._fp: np.ndarray | None = None
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -255,10 +255,14 @@ class ScriptedDemonstrator:
         self.yaw = object_yaw_deg(self.obj_pose[3:])
         self.table_z = float(np.asarray(pr.table_pos_m)[2])
         self.nodes = None if pr.object_nodes_m is None else np.asarray(pr.object_nodes_m, dtype=np.float64)
+        self._fp = None  # the footprint of this observation, built when planning needs it
 
     def _footprint(self) -> np.ndarray:
         """(N, 3) points of the object's surface (world m): a box/sphere sampled at the object's pose,
-        plus the FEM nodes of a soft object (a coarse mesh alone leaves gaps along a face line)."""
+        plus the FEM nodes of a soft object (a coarse mesh alone leaves gaps along a face line).
+        Built once per observation."""
+        if self._fp is not None:
+            return self._fp
         R = quat_to_matrix(self.obj_pose[3:])
         h = self.size / 2
         g = np.linspace(-1, 1, 9)
@@ -270,7 +274,8 @@ class ScriptedDemonstrator:
             xx, yy, zz = np.meshgrid(g, g, np.array([-1.0, 0.0, 1.0]), indexing="ij")
             pts = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * h
         pts = self.obj_pose[:3] + pts @ R.T
-        return pts if self.nodes is None else np.concatenate([pts, self.nodes], 0)
+        self._fp = pts if self.nodes is None else np.concatenate([pts, self.nodes], 0)
+        return self._fp
 
     def _pull_height(self, h_m: float | None = None) -> float:
         """Height (m above the table) for a tip pulling or pinching the object: ``h_m`` (default
@@ -360,8 +365,7 @@ class ScriptedDemonstrator:
         c = self.config
         last = self.segments[-1].q1 if self.segments else q
         if self.phase == "touch":
-            if (not self.segments and c.near_end_stop_first and self.long and c.near_end_stop_deg > 0
-                    and self.yaw - 90.0 >= c.near_end_stop_deg):
+            if not self.segments and c.near_end_stop_first and self.long and self._near_end_on_thumb_side():
                 # the near end lies on the thumb's side: the thumb takes its place behind it before the
                 # touch, while the object still lies where it was put (the touch draws it toward the palm)
                 self._plan_thumb_stop(t, q, near_end=True)
@@ -384,7 +388,7 @@ class ScriptedDemonstrator:
             if abs(err) <= c.thumb_in_deg or self.align_pulls >= c.max_align_pulls:
                 self._plan_thumb_stop(t, last)
                 return
-            if self.align_pulls == 0 and c.near_end_stop_deg > 0 and err >= c.near_end_stop_deg:
+            if self.align_pulls == 0 and self._near_end_on_thumb_side():
                 # the near end lies on the thumb's (+y) side: the thumb waits behind it from the start, so
                 # the far-end pulls turn the object about that end and cannot sweep it under the palm
                 self._plan_thumb_stop(t, last, near_end=True)
@@ -416,9 +420,10 @@ class ScriptedDemonstrator:
                 # it waited behind the near end while the object turned: move it to the centre line for the
                 # pinch, if it reaches behind the near face there (else it would land on the object)
                 self._recentred = True
-                spot, near, res = self._thumb_spot(last)
-                if res <= c.max_reach_error_m and spot[0] <= near - c.thumb_gap_m + 0.003:
-                    self._plan_thumb_stop(t, last, low=True)
+                spot = self._thumb_spot(last)
+                p, near, res = spot
+                if res <= c.max_reach_error_m and p[0] <= near - c.thumb_gap_m + 0.003:
+                    self._plan_thumb_stop(t, last, low=True, spot=spot)
                     return
                 self._note(t, "the thumb does not reach behind the near face on the centre line; it stays")
             final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop()
@@ -436,6 +441,12 @@ class ScriptedDemonstrator:
         # hold: keep the last segment (squeeze) forever
         s = self.segments[-1]
         self.segments.append(_Segment(t, t + 10_000, s.q1, s.q1, s.lead_rad, "hold", s.squeeze))
+
+    def _near_end_on_thumb_side(self) -> bool:
+        """yaw - 90° >= ``near_end_stop_deg`` (> 0): the near end lies on the thumb's (+y) side, where the
+        thumb waits behind it while the far-end pulls turn the object."""
+        c = self.config
+        return c.near_end_stop_deg > 0 and self.yaw - 90.0 >= c.near_end_stop_deg
 
     def _hook(self, finger: str, q0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(q above the hook, q at the hook, hook point) for ``finger`` or None if not reachable."""
@@ -627,9 +638,9 @@ class ScriptedDemonstrator:
         """
         c = self.config
         y0 = float(self.obj_pose[1])
-        if near_end:  # toward the line through the object's nearest (-x) point
+        if near_end:  # the line through the object's nearest (-x) point
             pts = self._footprint()
-            y0 += c.near_end_stop_frac * (float(pts[np.argmin(pts[:, 0]), 1]) - y0)
+            y0 = float(pts[np.argmin(pts[:, 0]), 1])
         ys = sorted({float(np.clip(y0 + d, *c.thumb_y_range_m)) for d in np.arange(-0.06, 0.061, 0.02)},
                     key=lambda y: (abs(y - y0), -y))
         for y in ys:
@@ -650,13 +661,15 @@ class ScriptedDemonstrator:
         _, res = self.ik("thumb", p, q)
         return p, near, res
 
-    def _plan_thumb_stop(self, t: int, q_from: np.ndarray, near_end: bool = False, low: bool = False) -> None:
+    def _plan_thumb_stop(self, t: int, q_from: np.ndarray, near_end: bool = False, low: bool = False,
+                         spot: tuple[np.ndarray, float, float] | None = None) -> None:
         """Bring the thumb tip just behind the near face: a backstop the drag pulls the object against,
         and the pinch's opposing digit. ``low`` (or a tall object, or ``near_end``): in along a line
-        behind the near face; else high through ``thumb_via_m``, then down onto the spot."""
+        behind the near face; else high through ``thumb_via_m``, then down onto the spot. ``spot``: a
+        ``_thumb_spot(q_from, near_end)`` result already at hand."""
         c = self.config
         q = np.array(q_from, dtype=np.float64)
-        stop, near, _ = self._thumb_spot(q, near_end)
+        stop, near, _ = spot if spot is not None else self._thumb_spot(q, near_end)
         self._stop = stop
         n = self._ticks(c.thumb_above_ticks)
         where = f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m"
@@ -724,7 +737,9 @@ class ScriptedDemonstrator:
         if self._stop is None or not self.long or not self.config.squeeze_balance:
             return w
         y_t = float(self._stop[1])
-        ys = {f: float(self.tip_world(q, f)[1]) for f in FINGERS if self.tip_world(q, f)[2] < self._top_z()}
+        tips = {f: self.tip_world(q, f) for f in FINGERS}
+        top = self._top_z()
+        ys = {f: float(p[1]) for f, p in tips.items() if p[2] < top}
         for _ in range(2 * len(ys)):
             tot = sum(w[f] for f in ys)
             if tot <= 0:
