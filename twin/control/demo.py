@@ -93,8 +93,11 @@ class DemoConfig:
                                          # (where it reaches; 0 = off)
     thumb_push_lever: tuple[float, float] = (0.3, 0.7)  # ... on the near face, this fraction of the half
                                          # length from the centre (nearer the end its side knocks the end face)
+    push_first_deg: float = 0.0          # yaw - 90° at least this (> 0): the thumb pushes first, before any pull
     thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
+    couple_push_m: float = 0.015         # ... and, for a soft object, pushes the near end this far out (+x) during
+                                         # each pull (0 = a still stop)
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
     near_end_stop_first: bool = True     # ... and takes that place before the touch (the touch draws the object in)
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
@@ -383,6 +386,7 @@ class ScriptedDemonstrator:
                 return
             self.phase = "align" if self.long else "drag"
             self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
+            self._push_due = self.long and c.push_first_deg > 0 and self.yaw - 90.0 >= c.push_first_deg
         if self.phase == "align" and self._stop is None:
             err = self.yaw - 90.0
             if abs(err) <= c.thumb_in_deg or self.align_pulls >= c.max_align_pulls:
@@ -523,8 +527,20 @@ class ScriptedDemonstrator:
         if self._stop is not None:  # turning about the near end on the thumb: pull straight in (no lateral drift)
             d = (1.0 - c.stopped_pull_x) * d + c.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
         end = hook + d / max(np.linalg.norm(d), 1e-9) * c.align_pull_length_m
-        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length)")
-        self._schedule_pull(t, q_from, q_rest, {f: (q_above, q_hook, hook, end)}, False)
+        hooks = {f: (q_above, q_hook, hook, end)}
+        note = ""
+        if self.soft and self._stop is not None and c.couple_push_m > 0 and (self._stop[1] - self.obj_pose[1]) * err > 0:
+            # soft: the waiting thumb pushes the near end out while the finger pulls the far end in, a couple that
+            # turns the object about its centre; turned about its near end, the soft bag is swept under the palm
+            # (only where the thumb's +x push turns the object the right way: on the near end's side)
+            push = self._stop.copy()
+            push[0] = min(push[0] + c.couple_push_m, c.thumb_max_x_m)
+            q_push, res = self.ik("thumb", push, q_from)
+            if res <= c.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
+                hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
+                note = f", the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
+        self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length){note}")
+        self._schedule_pull(t, q_from, q_rest, hooks, False, thumb_stays="thumb" in hooks)
         return True
 
     def _axes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -563,7 +579,8 @@ class ScriptedDemonstrator:
             return True
         return False
 
-    def _schedule_pull(self, t: int, q_from: np.ndarray, q_rest: np.ndarray, hooks: dict, final: bool) -> None:
+    def _schedule_pull(self, t: int, q_from: np.ndarray, q_rest: np.ndarray, hooks: dict, final: bool,
+                       thumb_stays: bool = False) -> None:
         """reach above the hooks -> lower onto them -> pull each tip straight to its end point (IK
         waypoints) -> lift and straighten (unless ``final``: the grasp starts from the hooked pose)."""
         c = self.config
@@ -581,7 +598,13 @@ class ScriptedDemonstrator:
                 qw[idx] = qf[idx]
             ways.append(qw.copy())
         q_up = qw.copy()
+        if thumb_stays:  # the waiting thumb pushed along: it stays where it ended, the new backstop
+            q_rest = q_rest.copy()
+            q_rest[12:16] = qw[12:16]
+            self._stop = np.array(hooks["thumb"][3], dtype=np.float64)
         for f in hooks:
+            if f == "thumb" and thumb_stays:
+                continue
             qf, _ = self.ik(f, self.tip_world(qw, f) + np.array([0.0, 0.0, 0.03]), qw)
             idx = list(FINGER_JOINTS[f])
             q_up[idx] = qf[idx]
