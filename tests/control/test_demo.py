@@ -6,7 +6,7 @@ import pytest
 
 from twin.config import load_config, save_config
 from twin.control.demo import DemoConfig, ScriptedDemonstrator, object_yaw_deg
-from twin.control.evaluate import axis_error_deg
+from twin.control.evaluate import axis_error_deg, object_palm_distance_m
 from twin.control.tasks import run_sim_trial
 
 
@@ -34,6 +34,19 @@ def test_object_yaw_and_in_plane_axis_error():
     assert axis_error_deg(tilted, palm) == pytest.approx(20.0, abs=1e-6)  # 3D angle (old behaviour)
     q60 = np.array([0, 0, np.sin(np.pi / 6), np.cos(np.pi / 6)])
     assert axis_error_deg(q60, palm, palm_normal=(1, 0, 0)) == pytest.approx(30.0, abs=1e-6)
+
+
+def test_a_long_object_held_near_one_end_is_at_the_hand():
+    palm = np.array([0.04, 0.0, 0.12])
+    q90 = np.array([0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # long axis along world y
+    pose = np.concatenate([[0.0, -0.125, 0.04], q90])  # centre > 0.15 m away, its +y end under the palm
+    centre = float(np.linalg.norm(pose[:3] - palm))
+    assert centre > 0.15
+    near_end = object_palm_distance_m(pose, palm, long_object=True, length_m=0.22)
+    assert near_end == pytest.approx(np.linalg.norm(np.array([0.0, -0.015, 0.04]) - palm))
+    assert near_end < 0.1 <= 0.15 < centre
+    assert object_palm_distance_m(pose, palm, long_object=False, length_m=0.22) == pytest.approx(centre)
+    assert object_palm_distance_m(np.full(7, np.nan), palm, long_object=True, length_m=0.22) == np.inf
 
 
 def test_demonstrator_is_deterministic_for_the_same_observations(hand):
@@ -94,6 +107,25 @@ def test_box_at_45_is_turned_toward_the_palm_axis():
     assert any(n.startswith("thumb pushes the near face out") for n in notes), notes
     assert abs(yaw_end - 90.0) < 25.0, (yaw_end, notes)  # from 45° ± 3° at the start
 
+
+
+@pytest.mark.slow
+def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
+    # the near end lies on the thumb's side: the waiting thumb pushes it out while the ring/middle finger pulls
+    # the far end in; a still thumb (couple_push_m = 0) lets the pulls turn the bag about its near end, slower
+    from twin.backends.sim import SimBackend
+    from twin.control.loop import run_episode
+    from twin.control.tasks import build_scene
+
+    err = {}
+    for push in (0.015, 0.0):
+        with SimBackend() as b:
+            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(couple_push_m=push))
+            run_episode(b, ctrl, 380, seed=0, scene=build_scene("pet_bottle_bag", 135.0, 0))
+            err[push] = abs(object_yaw_deg(b.observe().privileged.object_pose[3:]) - 90.0)
+        notes = [note for _, _, note in ctrl.log]
+        assert any("the thumb pushes the near end" in n for n in notes) == (push > 0), notes
+    assert err[0.015] <= 8.0 < 10.0 <= err[0.0], err
 
 
 @pytest.mark.slow

@@ -16,7 +16,9 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    paper's choice (yaw < 90°: index, yaw > 90°: ring ("little"), near 90°: middle). A far-end pull
    turns the object about its near end, which sweeps it toward the palm; so after each pull the
    thumb pushes the near face back out (where it reaches: yaw < 90°), and when the near end lies on
-   the thumb's side (yaw > 90°) the thumb waits behind it, placed there before the touch.
+   the thumb's side (yaw > 90°) the thumb waits behind it, placed there before the touch; for a soft
+   object it also pushes that end out during each pull, a couple that turns the object about its
+   centre (the soft bag, turned about its near end, ends under the palm).
 3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
    that waited behind the near end first moves to the object's centre line); index + middle + ring
    hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is

@@ -26,7 +26,8 @@ class SuccessCriteria:
     hold_s: float = 2.0  # table retracted and the object still held this long
     retract_settle_s: float = 1.0  # time for the table to move away before the hold clock starts
     max_drop_m: float = 0.04  # object centre may sink this much relative to the palm while held
-    max_palm_distance_m: float = 0.15  # and must stay this close to the palm origin
+    max_palm_distance_m: float = 0.15  # and must stay this close to the palm origin (a long object: its axis
+                                       # segment, so one held near an end is at the hand; see object_palm_distance_m)
     min_table_travel_m: float = 0.10  # the table must really have left (not blocked by the object/hand)
 
     def validate(self) -> None:
@@ -88,19 +89,27 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
     aligned = (err <= c.max_axis_error_deg) if long_object else True
     p0 = np.asarray(obs.privileged.object_pose[:3], dtype=np.float64)
     rel0 = _palm_frame(p0, palm_pos, palm_quat)
+    size = np.asarray(obs.privileged.extra.get("object_size_m", np.zeros(3)), dtype=np.float64)
+    axis = np.asarray(object_axis, dtype=np.float64)
+    length = float(np.abs(size) @ (np.abs(axis) / np.linalg.norm(axis))) if size.shape == (3,) else 0.0
+
+    def palm_distance(pose: np.ndarray) -> float:
+        return object_palm_distance_m(pose, palm_pos, long_object=long_object, length_m=length, object_axis=axis)
+
     # an object that is not at the hand when the evaluation starts (fell with an early table, pushed
     # away) is not held, whatever it does afterwards
-    held = bool(np.isfinite(p0).all() and np.linalg.norm(p0 - palm_pos) <= c.max_palm_distance_m)
+    dist0 = palm_distance(obs.privileged.object_pose)
+    held = bool(np.isfinite(p0).all() and dist0 <= c.max_palm_distance_m)
     backend.retract_table()
     n = int(round((c.retract_settle_s + c.hold_s) * backend.control_hz))
     worst_drop = 0.0
-    worst_dist = float(np.linalg.norm(p0 - palm_pos)) if np.isfinite(p0).all() else float("inf")
+    worst_dist = dist0
     for k in range(n if held else 0):
         obs = backend.step()
         p = obs.privileged.object_pose[:3]
         rel = _palm_frame(p, palm_pos, palm_quat)
         drop = float(np.linalg.norm(rel - rel0))
-        dist = float(np.linalg.norm(p - palm_pos))
+        dist = palm_distance(obs.privileged.object_pose)
         worst_drop, worst_dist = max(worst_drop, drop), max(worst_dist, dist)
         if not np.isfinite(p).all() or drop > c.max_drop_m or dist > c.max_palm_distance_m:
             held = False
@@ -114,6 +123,25 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
         "object_palm_distance_m": round(worst_dist, 4), "table_moved_m": round(table_moved, 4),
         "criteria": {"max_axis_error_deg": c.max_axis_error_deg, "hold_s": c.hold_s, "max_drop_m": c.max_drop_m},
     }
+
+
+def object_palm_distance_m(object_pose: np.ndarray, palm_pos: np.ndarray, *, long_object: bool,
+                           length_m: float = 0.0, object_axis=(1.0, 0.0, 0.0)) -> float:
+    """Distance (m) from the palm origin (3,) to the object: for a long object to the nearest point of its
+    axis segment (``length_m`` long along ``object_axis`` in the object frame, through the centre of
+    ``object_pose`` (7,)), else to its centre. A 0.22 m bag held near one end has its centre ~0.16 m from the
+    palm origin although it hangs in the hand. NaN in, inf out."""
+    pose = np.asarray(object_pose, dtype=np.float64)
+    p = pose[:3]
+    if not np.isfinite(pose).all():
+        return float("inf")
+    d = np.asarray(palm_pos, dtype=np.float64) - p
+    if long_object and length_m > 0:
+        a = quat_to_matrix(pose[3:]) @ np.asarray(object_axis, dtype=np.float64)
+        a = a / np.linalg.norm(a)
+        s = float(np.clip(np.dot(d, a), -length_m / 2, length_m / 2))
+        d = d - s * a
+    return float(np.linalg.norm(d))
 
 
 def _palm_frame(p_world: np.ndarray, palm_pos: np.ndarray, palm_quat: np.ndarray) -> np.ndarray:
