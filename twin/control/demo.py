@@ -95,7 +95,6 @@ class DemoConfig:
                                          # (where it reaches; 0 = off)
     thumb_push_lever: tuple[float, float] = (0.3, 0.7)  # ... on the near face, this fraction of the half
                                          # length from the centre (nearer the end its side knocks the end face)
-    push_first_deg: float = 0.0          # yaw - 90° at least this (> 0): the thumb pushes first, before any pull
     thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
     couple_push_m: float = 0.015         # ... and, for a soft object, pushes the near end this far out (+x) during
@@ -388,7 +387,6 @@ class ScriptedDemonstrator:
                 return
             self.phase = "align" if self.long else "drag"
             self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
-            self._push_due = self.long and c.push_first_deg > 0 and self.yaw - 90.0 >= c.push_first_deg
         if self.phase == "align" and self._stop is None:
             err = self.yaw - 90.0
             if abs(err) <= c.thumb_in_deg or self.align_pulls >= c.max_align_pulls:
@@ -531,13 +529,14 @@ class ScriptedDemonstrator:
         end = hook + d / max(np.linalg.norm(d), 1e-9) * c.align_pull_length_m
         hooks = {f: (q_above, q_hook, hook, end)}
         note = ""
-        if self.soft and self._stop is not None and c.couple_push_m > 0 and (self._stop[1] - self.obj_pose[1]) * err > 0:
+        near_end_side = self._stop is not None and (self._stop[1] - self.obj_pose[1]) * err > 0
+        if self.soft and near_end_side and c.couple_push_m > 0:
             # soft: the waiting thumb pushes the near end out while the finger pulls the far end in, a couple that
             # turns the object about its centre; turned about its near end, the soft bag is swept under the palm
             # (only where the thumb's +x push turns the object the right way: on the near end's side)
             push = self._stop.copy()
             push[0] = min(push[0] + c.couple_push_m, c.thumb_max_x_m)
-            q_push, res = self.ik("thumb", push, q_from)
+            _, res = self.ik("thumb", push, q_from)
             if res <= c.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
                 hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
                 note = f", the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
