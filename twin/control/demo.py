@@ -542,6 +542,8 @@ class ScriptedDemonstrator:
                 note = f", the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
         self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length){note}")
         self._schedule_pull(t, q_from, q_rest, hooks, False, thumb_stays="thumb" in hooks)
+        if "thumb" in hooks:
+            self._stop = hooks["thumb"][3].copy()  # the thumb waits where its push ended
         return True
 
     def _axes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -599,10 +601,9 @@ class ScriptedDemonstrator:
                 qw[idx] = qf[idx]
             ways.append(qw.copy())
         q_up = qw.copy()
-        if thumb_stays:  # the waiting thumb pushed along: it stays where it ended, the new backstop
+        if thumb_stays:  # the waiting thumb pushed along: it stays where it ended (the caller moves the backstop)
             q_rest = q_rest.copy()
             q_rest[12:16] = qw[12:16]
-            self._stop = np.array(hooks["thumb"][3], dtype=np.float64)
         for f in hooks:
             if f == "thumb" and thumb_stays:
                 continue

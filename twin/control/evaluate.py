@@ -98,8 +98,8 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
 
     # an object that is not at the hand when the evaluation starts (fell with an early table, pushed
     # away) is not held, whatever it does afterwards
-    dist0 = palm_distance(obs.privileged.object_pose)
-    held = bool(np.isfinite(p0).all() and dist0 <= c.max_palm_distance_m)
+    dist0 = palm_distance(obs.privileged.object_pose)  # inf for a NaN pose
+    held = bool(dist0 <= c.max_palm_distance_m)
     backend.retract_table()
     n = int(round((c.retract_settle_s + c.hold_s) * backend.control_hz))
     worst_drop = 0.0
