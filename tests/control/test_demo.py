@@ -129,6 +129,30 @@ def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
 
 
 @pytest.mark.slow
+def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
+    # seed 3: the first drag pull lifts the sponge on the tips; released, it springs back out. Planned at once,
+    # the final pull lowers onto it and pushes it further out, and the pinch starts with the near face far from
+    # the thumb; after the wait the pull brings the near face onto the thumb.
+    import re
+
+    from twin.backends.sim import SimBackend
+    from twin.control.loop import run_episode
+    from twin.control.tasks import build_scene
+
+    gap = {}
+    for wait in (20, 0):
+        with SimBackend() as b:
+            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(settle_max_ticks=wait))
+            run_episode(b, ctrl, 240, seed=3, scene=build_scene("sponge", None, 3))
+        pinch = [n for _, _, n in ctrl.log if n.startswith("pinch")]
+        assert pinch, ctrl.log
+        gap[wait] = float(re.search(r"near face (-?[0-9.]+) m", pinch[0]).group(1)) - float(ctrl._stop[0])
+        assert any(s.tag == "wait" for s in ctrl.segments) == (wait > 0)
+    free = DemoConfig().thumb_gap_m  # thumb tip centre behind a near face it just touches
+    assert gap[20] <= free + 0.006 < free + 0.01 <= gap[0], gap
+
+
+@pytest.mark.slow
 def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
     # Bullet's Neo-Hookean damping also brakes rigid-body rotation: with the bag's old damping (0.05) one
     # far-end alignment pull turned the FEM bag 3.4° where a rigid body of the same size turned 14.6°

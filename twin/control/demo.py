@@ -22,7 +22,9 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
 3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
    that waited behind the near end first moves to the object's centre line); index + middle + ring
    hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is
-   already there); the three tips form a straight edge that squares the face.
+   already there; the final, hooking one starts by ``grasp_deadline_tick``); the three tips form a
+   straight edge that squares the face. A soft object is first left to come to rest: released, it
+   springs back, and a pull planned on where it was lands on it.
 4. ``grasp``  - a pinch: the fingers stay hooked behind the far face, the thumb behind the near
    face, and both get a leader overshoot past the faces (the PD law turns it into squeeze force),
    held to the end of the trial. On a long object the finger squeezes are scaled so that their
@@ -106,6 +108,11 @@ class DemoConfig:
     # --- drag (phase 3)
     drag_pulls: int = 2
     drag_skip_m: float = 0.01            # near face this close to the thumb: the next pull is the final (hooking) one
+    settle_max_ticks: int = 20           # soft objects: before each drag-phase step, wait up to this long for the
+                                         # object to come to rest (0 = off)
+    settle_wait_ticks: int = 4           # ... in waits of this many ticks
+    settle_move_m: float = 0.0015        # ... at rest: moved at most this far over one wait
+    settle_lift_m: float = 0.004         # ... and at most this far above its starting height
     # --- grasp (phase 4): a pinch between the hooked fingers (far face) and the thumb (near face)
     grasp_deadline_tick: int = 470       # the final (hooking) drag pull starts at the latest here
     thumb_above_ticks: int = 14          # thumb: start pose -> above the point behind the near face
@@ -142,7 +149,9 @@ class DemoConfig:
     palm_pose_is_inertial: bool = False  # observation palm_pose is the palm's COM frame (see report)
 
     def validate(self) -> None:
-        for name in ("touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks", "lower_ticks",
+        if self.settle_max_ticks < 0:
+            raise ValueError("settle_max_ticks must be >= 0")
+        for name in ("settle_wait_ticks", "touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks", "lower_ticks",
                      "drag_ticks", "release_ticks", "thumb_above_ticks", "thumb_lower_ticks", "squeeze_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
@@ -223,6 +232,9 @@ class ScriptedDemonstrator:
         self._recentred = False
         self._touch_planned = False
         self._fp: np.ndarray | None = None
+        self._positions: list[np.ndarray] = []  # object position (3,) m at each observation
+        self._rest_z: float | None = None  # object height (m) at the first observation, at rest on the table
+        self._waited = 0  # ticks waited so far for the object to settle before the next drag-phase step
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -260,6 +272,9 @@ class ScriptedDemonstrator:
         self.table_z = float(np.asarray(pr.table_pos_m)[2])
         self.nodes = None if pr.object_nodes_m is None else np.asarray(pr.object_nodes_m, dtype=np.float64)
         self._fp = None  # the footprint of this observation, built when planning needs it
+        self._positions.append(self.obj_pose[:3].copy())
+        if self._rest_z is None:
+            self._rest_z = float(self.obj_pose[2])
 
     def _footprint(self) -> np.ndarray:
         """(N, 3) points of the object's surface (world m): a box/sphere sampled at the object's pose,
@@ -416,6 +431,8 @@ class ScriptedDemonstrator:
                     return
                 self._note(t, "no finger reaches behind the far face; dragging")
                 self.phase = "drag"
+        if self.phase == "drag" and self.soft and self._wait_to_settle(t, last):
+            return
         if self.phase == "drag":
             if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
                 self._plan_thumb_stop(t, last)
@@ -430,7 +447,9 @@ class ScriptedDemonstrator:
                     self._plan_thumb_stop(t, last, low=True, spot=spot)
                     return
                 self._note(t, "the thumb does not reach behind the near face on the centre line; it stays")
-            final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop()
+            # the final (hooking) pull starts by the grasp deadline: if the next one could not, this one is final
+            next_start = t + self._ticks(c.reach_ticks + c.lower_ticks + c.drag_ticks + c.release_ticks)
+            final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop() or next_start > c.grasp_deadline_tick
             if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
                 self._final_pull_planned = final
@@ -445,6 +464,28 @@ class ScriptedDemonstrator:
         # hold: keep the last segment (squeeze) forever
         s = self.segments[-1]
         self.segments.append(_Segment(t, t + 10_000, s.q1, s.q1, s.lead_rad, "hold", s.squeeze))
+
+    def _wait_to_settle(self, t: int, q: np.ndarray) -> bool:
+        """Hold still for ``settle_wait_ticks`` if the object is still moving or lifted off the table (a
+        released soft object springs back; a pull planned on where it was lands on it). At most
+        ``settle_max_ticks`` in a row, and never past the grasp deadline. True: a wait was planned."""
+        c = self.config
+        if t < c.grasp_deadline_tick and self._waited < c.settle_max_ticks and not self._settled():
+            self._waited += c.settle_wait_ticks
+            self._add(t, c.settle_wait_ticks, q, q, "wait")
+            return True
+        self._waited = 0
+        return False
+
+    def _settled(self) -> bool:
+        """The object moved at most ``settle_move_m`` over the last ``settle_wait_ticks`` ticks and lies
+        at most ``settle_lift_m`` above its starting height."""
+        c = self.config
+        k = c.settle_wait_ticks
+        if len(self._positions) <= k:
+            return True
+        moved = float(np.linalg.norm(self._positions[-1] - self._positions[-1 - k]))
+        return moved <= c.settle_move_m and float(self.obj_pose[2]) - self._rest_z <= c.settle_lift_m
 
     def _near_end_on_thumb_side(self) -> bool:
         """yaw - 90° >= ``near_end_stop_deg`` (> 0): the near end lies on the thumb's (+y) side, where the
