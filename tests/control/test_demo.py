@@ -153,6 +153,25 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
 
 
 @pytest.mark.slow
+def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
+    # bag at 45°, seed 3: aligned only at the deadline, with the thumb 3+ cm off the bag's centre line. Moving it
+    # to the centre line then put the pinch off to tick 605, its squeeze still ramping in when the trial ended
+    from twin.backends.sim import SimBackend
+    from twin.control.loop import run_episode
+    from twin.control.tasks import build_scene
+
+    with SimBackend() as b:
+        ctrl = ScriptedDemonstrator(b.spec)
+        run_episode(b, ctrl, 630, seed=3, scene=build_scene("pet_bottle_bag", 45.0, 3))
+    c = ctrl.config
+    late = [(t, n) for t, _, n in ctrl.log if t >= c.grasp_deadline_tick]
+    assert any(n.startswith("pinch") for _, n in late), ctrl.log
+    assert not any(n.startswith("thumb backstop") for _, n in late), late
+    pinch_tick = next(t for t, n in late if n.startswith("pinch"))
+    assert pinch_tick + round(c.squeeze_ticks * c.soft_time_scale) <= 600, late
+
+
+@pytest.mark.slow
 def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
     # Bullet's Neo-Hookean damping also brakes rigid-body rotation: with the bag's old damping (0.05) one
     # far-end alignment pull turned the FEM bag 3.4° where a rigid body of the same size turned 14.6°

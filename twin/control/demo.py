@@ -131,7 +131,8 @@ class DemoConfig:
     thumb_low_entry_height_m: float = 0.055  # ... tall: the object's top above the table more than this
     thumb_entry_lift_m: float = 0.015    # ... this far above the stop
     thumb_entry_back_m: float = 0.03     # ... this far behind it (-x), where it reaches
-    thumb_recentre_m: float = 0.03       # before the drag, a waiting thumb this far off the object's centre line moves
+    thumb_recentre_m: float = 0.03       # before the drag (until the grasp deadline), a waiting thumb this far off the
+                                         # object's centre line moves
     thumb_clear_m: float = 0.03          # the thumb tip passes at least this far above the object's top
     thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
@@ -437,9 +438,11 @@ class ScriptedDemonstrator:
             if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
                 self._plan_thumb_stop(t, last)
                 return
-            if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m:
+            if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m \
+                    and t < c.grasp_deadline_tick:
                 # it waited behind the near end while the object turned: move it to the centre line for the
-                # pinch, if it reaches behind the near face there (else it would land on the object)
+                # pinch, if it reaches behind the near face there (else it would land on the object). Not past
+                # the deadline: the move would put off the final pull, and the pinch, to the end of the trial
                 self._recentred = True
                 spot = self._thumb_spot(last)
                 p, near, res = spot
