@@ -69,7 +69,10 @@ def test_one_controller_three_backends(tmp_path, hand, real_dir):
     emu = AllegroEmulator(ch, spec=hand).start()
     xela = XelaServerEmulator(frame_paths=[real_dir / "XR23AHRCPP_frame.json"]).start()
     try:
-        cfg = RealConfig(can=CanConfig(interface="virtual", channel=ch), xela=XelaConfig(port=xela.port))
+        # a generous watchdog: this test is about one controller on three backends, and on a loaded 2-core CI
+        # machine the in-process emulators were once starved past the 0.2 s limit (the watchdog has its own tests)
+        cfg = RealConfig(can=CanConfig(interface="virtual", channel=ch), xela=XelaConfig(port=xela.port),
+                         watchdog_s=0.5)
         with make_backend("real", config=cfg, spec=hand) as real:
             real_trial = run_episode(real, ctrl, ticks).trial
     finally:
