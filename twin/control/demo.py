@@ -45,6 +45,7 @@ Never imports PyBullet.
 from __future__ import annotations
 
 import math
+from collections import deque
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
@@ -152,8 +153,9 @@ class DemoConfig:
     def validate(self) -> None:
         if self.settle_max_ticks < 0:
             raise ValueError("settle_max_ticks must be >= 0")
-        for name in ("settle_wait_ticks", "touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks", "lower_ticks",
-                     "drag_ticks", "release_ticks", "thumb_above_ticks", "thumb_lower_ticks", "squeeze_ticks"):
+        for name in ("settle_wait_ticks", "touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks",
+                     "lower_ticks", "drag_ticks", "release_ticks", "thumb_above_ticks", "thumb_lower_ticks",
+                     "squeeze_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.max_align_pulls < 0 or self.drag_pulls < 0:
@@ -233,7 +235,8 @@ class ScriptedDemonstrator:
         self._recentred = False
         self._touch_planned = False
         self._fp: np.ndarray | None = None
-        self._positions: list[np.ndarray] = []  # object position (3,) m at each observation
+        # object position (3,) m at the last settle_wait_ticks + 1 observations
+        self._positions: deque[np.ndarray] = deque(maxlen=self.config.settle_wait_ticks + 1)
         self._rest_z: float | None = None  # object height (m) at the first observation, at rest on the table
         self._waited = 0  # ticks waited so far for the object to settle before the next drag-phase step
 
@@ -487,7 +490,7 @@ class ScriptedDemonstrator:
         k = c.settle_wait_ticks
         if len(self._positions) <= k:
             return True
-        moved = float(np.linalg.norm(self._positions[-1] - self._positions[-1 - k]))
+        moved = float(np.linalg.norm(self._positions[-1] - self._positions[0]))
         return moved <= c.settle_move_m and float(self.obj_pose[2]) - self._rest_z <= c.settle_lift_m
 
     def _near_end_on_thumb_side(self) -> bool:
