@@ -172,6 +172,27 @@ def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
 
 
 @pytest.mark.slow
+def test_a_soft_bag_near_the_wrist_is_pushed_out_before_the_pinch():
+    # bag at 45°, seed 2: aligned, but dragged to x ~0.04 m; pinched there it drops when the table leaves.
+    # The thumb first pushes it out toward x 0.05 m, then the final pull brings it back onto the thumb
+    from twin.backends.sim import SimBackend
+    from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
+    from twin.control.loop import run_episode
+    from twin.control.tasks import build_scene
+
+    ok = {}
+    for x_min in (0.05, None):
+        with SimBackend() as b:
+            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(soft_grasp_min_x_m=x_min))
+            res = run_episode(b, ctrl, 630, seed=2, scene=build_scene("pet_bottle_bag", 45.0, 2))
+            b.command(res.trial.leader_rad[-1])
+            ok[x_min] = evaluate_sim_grasp(b, SuccessCriteria(), long_object=True)["success"]
+        notes = [n for _, _, n in ctrl.log]
+        assert any("the thumb pushes it" in n for n in notes) == (x_min is not None), notes
+    assert ok == {0.05: True, None: False}, ok
+
+
+@pytest.mark.slow
 def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
     # Bullet's Neo-Hookean damping also brakes rigid-body rotation: with the bag's old damping (0.05) one
     # far-end alignment pull turned the FEM bag 3.4° where a rigid body of the same size turned 14.6°

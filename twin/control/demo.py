@@ -24,7 +24,8 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is
    already there; the final, hooking one starts by ``grasp_deadline_tick``); the three tips form a
    straight edge that squares the face. A soft object is first left to come to rest: released, it
-   springs back, and a pull planned on where it was lands on it.
+   springs back, and a pull planned on where it was lands on it. One dragged too near the wrist is
+   pushed back out by the thumb before the final pull (pinched there, the bag dropped).
 4. ``grasp``  - a pinch: the fingers stay hooked behind the far face, the thumb behind the near
    face, and both get a leader overshoot past the faces (the PD law turns it into squeeze force),
    held to the end of the trial. On a long object the finger squeezes are scaled so that their
@@ -114,6 +115,10 @@ class DemoConfig:
     settle_wait_ticks: int = 4           # ... in waits of this many ticks
     settle_move_m: float = 0.0015        # ... at rest: moved at most this far over one wait
     settle_lift_m: float = 0.004         # ... and at most this far above its starting height
+    soft_grasp_min_x_m: float | None = 0.05  # soft objects: before the final pull, the thumb pushes an object whose
+                                         # centre lies nearer the wrist (world x) out to here, where it reaches
+                                         # (a soft bag pinched at x 0.037 m dropped at once; None = off)
+    push_out_ticks: int = 10             # ... over this long
     # --- grasp (phase 4): a pinch between the hooked fingers (far face) and the thumb (near face)
     grasp_deadline_tick: int = 470       # the final (hooking) drag pull starts at the latest here
     thumb_above_ticks: int = 14          # thumb: start pose -> above the point behind the near face
@@ -153,7 +158,7 @@ class DemoConfig:
     def validate(self) -> None:
         if self.settle_max_ticks < 0:
             raise ValueError("settle_max_ticks must be >= 0")
-        for name in ("settle_wait_ticks", "touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks",
+        for name in ("settle_wait_ticks", "push_out_ticks", "touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks",
                      "lower_ticks", "drag_ticks", "release_ticks", "thumb_above_ticks", "thumb_lower_ticks",
                      "squeeze_ticks"):
             if getattr(self, name) < 1:
@@ -233,6 +238,7 @@ class ScriptedDemonstrator:
         self._push_due = False
         self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
         self._recentred = False
+        self._pushed_out = False
         self._touch_planned = False
         self._fp: np.ndarray | None = None
         # object position (3,) m at the last settle_wait_ticks + 1 observations
@@ -456,6 +462,8 @@ class ScriptedDemonstrator:
             # the final (hooking) pull starts by the grasp deadline: if the next one could not, this one is final
             next_start = t + self._ticks(c.reach_ticks + c.lower_ticks + c.drag_ticks + c.release_ticks)
             final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop() or next_start > c.grasp_deadline_tick
+            if final and self.soft and not self._pushed_out and self._plan_push_out(t, last):
+                return
             if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
                 self._final_pull_planned = final
@@ -470,6 +478,25 @@ class ScriptedDemonstrator:
         # hold: keep the last segment (squeeze) forever
         s = self.segments[-1]
         self.segments.append(_Segment(t, t + 10_000, s.q1, s.q1, s.lead_rad, "hold", s.squeeze))
+
+    def _plan_push_out(self, t: int, q: np.ndarray) -> bool:
+        """Before the final pull on a soft object: if its centre lies nearer the wrist than
+        ``soft_grasp_min_x_m`` (world x), the thumb (the backstop) pushes it out by the difference, as far
+        as the thumb reaches, and stays there as the new backstop. True: a push was planned."""
+        c = self.config
+        self._pushed_out = True
+        if self._stop is None or c.soft_grasp_min_x_m is None:
+            return False
+        d = min(c.soft_grasp_min_x_m - float(self.obj_pose[0]), c.thumb_max_x_m - float(self._stop[0]))
+        if d < 0.005:
+            return False
+        stop = self._stop + np.array([d, 0.0, 0.0])
+        if self.ik("thumb", stop, q)[1] > c.max_reach_error_m:
+            return False
+        self._note(t, f"object near the wrist (x {self.obj_pose[0]:.3f} m): the thumb pushes it {1e3 * d:.0f} mm out")
+        self._stop = stop
+        self._tip_path(t, q, "thumb", [stop.copy()], self._ticks(c.push_out_ticks), "thumb-push")
+        return True
 
     def _wait_to_settle(self, t: int, q: np.ndarray) -> bool:
         """Hold still for ``settle_wait_ticks`` if the object is still moving or lifted off the table (a
