@@ -1,6 +1,9 @@
 """Scripted demonstrator (twin.control.demo) and the sim success evaluator, end to end in the sim."""
 from __future__ import annotations
 
+import re
+from contextlib import contextmanager
+
 import numpy as np
 import pytest
 
@@ -91,16 +94,23 @@ def test_early_table_retract_fails():
     assert not s["held"] and not s["success"], s
 
 
-@pytest.mark.slow
-def test_box_at_45_is_turned_toward_the_palm_axis():
-    # closed loop on yaw: the log shows the alignment pulls and the yaw error shrinking
+@contextmanager
+def _demo_episode(obj: str, yaw_deg: float | None, seed: int, ticks: int, **config):
+    """The demonstrator (``DemoConfig(**config)``) run for ``ticks`` on a sim scene; yields (backend, controller,
+    episode result) with the backend still open."""
     from twin.backends.sim import SimBackend
     from twin.control.loop import run_episode
     from twin.control.tasks import build_scene
 
     with SimBackend() as b:
-        ctrl = ScriptedDemonstrator(b.spec)
-        run_episode(b, ctrl, 330, seed=2, scene=build_scene("corrugated_box", 45.0, 2))
+        ctrl = ScriptedDemonstrator(b.spec, DemoConfig(**config))
+        yield b, ctrl, run_episode(b, ctrl, ticks, seed=seed, scene=build_scene(obj, yaw_deg, seed))
+
+
+@pytest.mark.slow
+def test_box_at_45_is_turned_toward_the_palm_axis():
+    # closed loop on yaw: the log shows the alignment pulls and the yaw error shrinking
+    with _demo_episode("corrugated_box", 45.0, 2, 330) as (b, ctrl, _):
         yaw_end = object_yaw_deg(b.observe().privileged.object_pose[3:])
     notes = [note for _, _, note in ctrl.log]
     assert any(n.startswith("align pull with index") for n in notes), notes  # the paper's finger for 45°
@@ -113,15 +123,9 @@ def test_box_at_45_is_turned_toward_the_palm_axis():
 def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
     # the near end lies on the thumb's side: the waiting thumb pushes it out while the ring/middle finger pulls
     # the far end in; a still thumb (couple_push_m = 0) lets the pulls turn the bag about its near end, slower
-    from twin.backends.sim import SimBackend
-    from twin.control.loop import run_episode
-    from twin.control.tasks import build_scene
-
     err = {}
     for push in (0.015, 0.0):
-        with SimBackend() as b:
-            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(couple_push_m=push))
-            run_episode(b, ctrl, 380, seed=0, scene=build_scene("pet_bottle_bag", 135.0, 0))
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, couple_push_m=push) as (b, ctrl, _):
             err[push] = abs(object_yaw_deg(b.observe().privileged.object_pose[3:]) - 90.0)
         notes = [note for _, _, note in ctrl.log]
         assert any("the thumb pushes the near end" in n for n in notes) == (push > 0), notes
@@ -133,21 +137,13 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
     # seed 3: the first drag pull lifts the sponge on the tips; released, it springs back out. Planned at once,
     # the final pull lowers onto it and pushes it further out, and the pinch starts with the near face far from
     # the thumb; after the wait the pull brings the near face onto the thumb.
-    import re
-
-    from twin.backends.sim import SimBackend
-    from twin.control.loop import run_episode
-    from twin.control.tasks import build_scene
-
     gap = {}
     for wait in (20, 0):
-        with SimBackend() as b:
-            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(settle_max_ticks=wait))
-            run_episode(b, ctrl, 240, seed=3, scene=build_scene("sponge", None, 3))
-        pinch = [n for _, _, n in ctrl.log if n.startswith("pinch")]
-        assert pinch, ctrl.log
-        gap[wait] = float(re.search(r"near face (-?[0-9.]+) m", pinch[0]).group(1)) - float(ctrl._stop[0])
-        assert any(s.tag == "wait" for s in ctrl.segments) == (wait > 0)
+        with _demo_episode("sponge", None, 3, 240, settle_max_ticks=wait) as (_, ctrl, _):
+            pinch = [n for _, _, n in ctrl.log if n.startswith("pinch")]
+            assert pinch, ctrl.log
+            gap[wait] = float(re.search(r"near face (-?[0-9.]+) m", pinch[0]).group(1)) - float(ctrl._stop[0])
+            assert any(s.tag == "wait" for s in ctrl.segments) == (wait > 0)
     free = DemoConfig().thumb_gap_m  # thumb tip centre behind a near face it just touches
     assert gap[20] <= free + 0.006 < free + 0.01 <= gap[0], gap
 
@@ -156,14 +152,8 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
 def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
     # bag at 45°, seed 3: aligned only at the deadline, with the thumb 3+ cm off the bag's centre line. Moving it
     # to the centre line then put the pinch off to tick 605, its squeeze still ramping in when the trial ended
-    from twin.backends.sim import SimBackend
-    from twin.control.loop import run_episode
-    from twin.control.tasks import build_scene
-
-    with SimBackend() as b:
-        ctrl = ScriptedDemonstrator(b.spec)
-        run_episode(b, ctrl, 630, seed=3, scene=build_scene("pet_bottle_bag", 45.0, 3))
-    c = ctrl.config
+    with _demo_episode("pet_bottle_bag", 45.0, 3, 630) as (_, ctrl, _):
+        c = ctrl.config
     late = [(t, n) for t, _, n in ctrl.log if t >= c.grasp_deadline_tick]
     assert any(n.startswith("pinch") for _, n in late), ctrl.log
     assert not any(n.startswith("thumb backstop") for _, n in late), late
@@ -175,16 +165,11 @@ def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
 def test_a_soft_bag_near_the_wrist_is_pushed_out_before_the_pinch():
     # bag at 45°, seed 2: aligned, but dragged to x ~0.04 m; pinched there it drops when the table leaves.
     # The thumb first pushes it out toward x 0.05 m, then the final pull brings it back onto the thumb
-    from twin.backends.sim import SimBackend
     from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
-    from twin.control.loop import run_episode
-    from twin.control.tasks import build_scene
 
     ok = {}
     for x_min in (0.05, None):
-        with SimBackend() as b:
-            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(soft_grasp_min_x_m=x_min))
-            res = run_episode(b, ctrl, 630, seed=2, scene=build_scene("pet_bottle_bag", 45.0, 2))
+        with _demo_episode("pet_bottle_bag", 45.0, 2, 630, soft_grasp_min_x_m=x_min) as (b, ctrl, res):
             b.command(res.trial.leader_rad[-1])
             ok[x_min] = evaluate_sim_grasp(b, SuccessCriteria(), long_object=True)["success"]
         notes = [n for _, _, n in ctrl.log]

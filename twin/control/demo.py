@@ -46,8 +46,8 @@ Never imports PyBullet.
 from __future__ import annotations
 
 import math
-from collections import deque
 import xml.etree.ElementTree as ET
+from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -158,9 +158,9 @@ class DemoConfig:
     def validate(self) -> None:
         if self.settle_max_ticks < 0:
             raise ValueError("settle_max_ticks must be >= 0")
-        for name in ("settle_wait_ticks", "push_out_ticks", "touch_lower_ticks", "touch_hold_ticks", "touch_lift_ticks", "reach_ticks",
-                     "lower_ticks", "drag_ticks", "release_ticks", "thumb_above_ticks", "thumb_lower_ticks",
-                     "squeeze_ticks"):
+        for name in ("settle_wait_ticks", "push_out_ticks", "touch_lower_ticks", "touch_hold_ticks",
+                     "touch_lift_ticks", "reach_ticks", "lower_ticks", "drag_ticks", "release_ticks",
+                     "thumb_above_ticks", "thumb_lower_ticks", "squeeze_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.max_align_pulls < 0 or self.drag_pulls < 0:
@@ -485,7 +485,7 @@ class ScriptedDemonstrator:
         as the thumb reaches, and stays there as the new backstop. True: a push was planned."""
         c = self.config
         self._pushed_out = True
-        if self._stop is None or c.soft_grasp_min_x_m is None:
+        if c.soft_grasp_min_x_m is None:  # (the drag phase has placed the backstop: self._stop is set)
             return False
         d = min(c.soft_grasp_min_x_m - float(self.obj_pose[0]), c.thumb_max_x_m - float(self._stop[0]))
         if d < 0.005:
@@ -514,8 +514,7 @@ class ScriptedDemonstrator:
         """The object moved at most ``settle_move_m`` over the last ``settle_wait_ticks`` ticks and lies
         at most ``settle_lift_m`` above its starting height."""
         c = self.config
-        k = c.settle_wait_ticks
-        if len(self._positions) <= k:
+        if len(self._positions) < self._positions.maxlen:
             return True
         moved = float(np.linalg.norm(self._positions[-1] - self._positions[0]))
         return moved <= c.settle_move_m and float(self.obj_pose[2]) - self._rest_z <= c.settle_lift_m
