@@ -165,14 +165,11 @@ def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
 def test_a_soft_bag_near_the_wrist_is_pushed_out_before_the_pinch():
     # bag at 45°, seed 2: aligned, but dragged to x ~0.04 m; pinched there it drops when the table leaves.
     # The thumb first pushes it out toward x 0.05 m, then the final pull brings it back onto the thumb
-    from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
-
     ok = {}
     for x_min in (0.05, None):
-        with _demo_episode("pet_bottle_bag", 45.0, 2, 630, soft_grasp_min_x_m=x_min) as (b, ctrl, res):
-            b.command(res.trial.leader_rad[-1])
-            ok[x_min] = evaluate_sim_grasp(b, SuccessCriteria(), long_object=True)["success"]
-        notes = [n for _, _, n in ctrl.log]
+        trial = run_sim_trial("pet_bottle_bag", 45.0, 2, "demo", options={"demo": {"soft_grasp_min_x_m": x_min}})
+        ok[x_min] = trial.meta.success["success"]
+        notes = [n for _, _, n in trial.meta.extra["controller_log"]]
         assert any("the thumb pushes it" in n for n in notes) == (x_min is not None), notes
     assert ok == {0.05: True, None: False}, ok
 

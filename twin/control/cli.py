@@ -25,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--video", type=Path, default=None, help="also render the trial to this MP4")
     p.add_argument("--no-eval", action="store_true", help="skip the success evaluation (sim)")
     p.add_argument("--gui", action="store_true", help="PyBullet GUI (sim)")
+    p.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
+                   help="demonstrator settings (DemoConfig fields; the rest keep their defaults)")
     p.add_argument("--transducer", type=Path, default=None,
                    help="transducer TOML (sim; default calibration/uskin_default.toml, or one from twin calibrate)")
     p.set_defaults(func=cmd_run)
@@ -40,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--ticks", type=int, default=None)
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--ray", default=None, help="Ray address (or 'auto')")
+    e.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
+                   help="demonstrator settings (--controller demo); a copy is saved in --out")
     e.add_argument("--out", type=Path, default=Path("eval"))
     e.set_defaults(func=cmd_eval)
 
@@ -76,6 +80,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         orient = args.orientation if args.orientation is not None else SceneConfig().yaw_deg
         opts = {"backend": {"gui": bool(args.gui), "transducer": str(args.transducer or "")}, "checkpoint": args.checkpoint, "trial": args.trial,
                 "closed_loop_ratio": args.closed_loop_ratio}
+        if args.demo_config:
+            opts["demo"] = _demo_options(args.demo_config, args.controller or "demo", "run")
         trial = run_sim_trial(obj, orient, args.seed, args.controller or "demo", ticks=ticks or 630,
                               evaluate=not args.no_eval, options=opts, progress=True)
         out = args.out or DEFAULT_TRIAL_DIR / f"run_sim_{obj}_{int(orient):03d}deg_s{args.seed:04d}.h5"
@@ -109,6 +115,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_options(path: Path, controller: str, verb: str) -> dict:
+    """--demo-config: the validated DemoConfig as a task option dict (exits with the file and field on error)."""
+    from twin.config import ConfigError
+    from twin.control.tasks import load_demo_options
+
+    if controller != "demo":
+        raise SystemExit(f"twin {verb}: --demo-config applies to --controller demo, not {controller!r}")
+    try:
+        return load_demo_options(path)
+    except ConfigError as exc:
+        raise SystemExit(f"twin {verb}: {exc}") from exc
+
+
 def _latest_sim_trial() -> Path | None:
     cands = sorted(DEFAULT_TRIAL_DIR.glob("run_sim_*.h5"), key=lambda p: p.stat().st_mtime)
     return cands[-1] if cands else None
@@ -130,6 +149,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         opts["checkpoint"] = str(args.checkpoint)
     if args.ticks:
         opts["ticks"] = args.ticks
+    if args.demo_config:
+        opts["demo"] = _demo_options(args.demo_config, args.controller, "eval")
+        from twin.config import atomic_write_text, dumps_toml
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.out / "demo_config.toml", dumps_toml(opts["demo"]))
     tasks = []
     for obj in objects:
         spec = load_object_spec(obj)

@@ -136,4 +136,7 @@ def run_episode(backend: HandBackend, controller: Controller, n_ticks: int | Non
         from twin.config import config_to_dict
 
         meta.extra["controller_config"] = config_to_dict(cfg)  # e.g. the demonstrator's DemoConfig
+    log = getattr(controller, "log", None)
+    if isinstance(log, list) and log:  # e.g. the demonstrator's decisions: (tick, phase, note)
+        meta.extra["controller_log"] = [list(entry) for entry in log]
     return EpisodeResult(rec.to_trial(meta), obs, overruns)

@@ -15,15 +15,28 @@ from twin.control.loop import PAPER_TRIAL_TICKS, run_episode
 CONTROLLERS = ("demo", "hold", "replay", "policy")
 
 
+def load_demo_options(path: str | os.PathLike) -> dict[str, Any]:
+    """A demonstrator config TOML (fields of ``DemoConfig``; the rest keep their defaults), validated, as the
+    plain dict a task carries in ``options["demo"]``. ConfigError names the file and the field."""
+    from twin.config import config_to_dict, load_config
+    from twin.control.demo import DemoConfig
+
+    return config_to_dict(load_config(DemoConfig, path))
+
+
 def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = None,
                     trial: str | os.PathLike | None = None, closed_loop_ratio: float = 0.5,
-                    device: str = "cpu"):
-    """A controller by name: ``demo`` (scripted demonstrator), ``hold`` (home pose), ``replay``
-    (open-loop leader joints of ``trial``), ``policy`` (a trained ``checkpoint``)."""
+                    device: str = "cpu", demo: dict[str, Any] | None = None):
+    """A controller by name: ``demo`` (scripted demonstrator; ``demo`` overrides ``DemoConfig`` fields),
+    ``hold`` (home pose), ``replay`` (open-loop leader joints of ``trial``), ``policy`` (a trained
+    ``checkpoint``)."""
+    if demo and name != "demo":
+        raise ValueError(f"demonstrator options given for controller {name!r}")
     if name == "demo":
-        from twin.control.demo import ScriptedDemonstrator
+        from twin.config import config_from_dict
+        from twin.control.demo import DemoConfig, ScriptedDemonstrator
 
-        return ScriptedDemonstrator(spec)
+        return ScriptedDemonstrator(spec, config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
     if name == "hold":
         from twin.control.replay import HoldController
 
@@ -61,7 +74,10 @@ def build_scene(object_name: str, orientation_deg: float | None, seed: int, opti
 def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, controller: str = "demo", *,
                   ticks: int = PAPER_TRIAL_TICKS, evaluate: bool = True, options: dict[str, Any] | None = None,
                   progress: bool = False, early_table_retract_tick: int | None = None):
-    """Run one sim trial; returns the Trial with ``meta.success`` filled (when ``evaluate``)."""
+    """Run one sim trial; returns the Trial with ``meta.success`` filled (when ``evaluate``).
+
+    ``options``: ``backend`` and ``scene`` (field overrides), ``demo`` (DemoConfig field overrides),
+    ``checkpoint``, ``trial``, ``closed_loop_ratio``."""
     from twin.backends.sim import SimBackend, SimBackendConfig
     from twin.config import config_from_dict
     from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
@@ -73,7 +89,8 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
     with SimBackend(cfg) as backend:
         ctrl = make_controller(controller, backend.spec, checkpoint=options.get("checkpoint"),
                                trial=options.get("trial"),
-                               closed_loop_ratio=float(options.get("closed_loop_ratio", 0.5)))
+                               closed_loop_ratio=float(options.get("closed_loop_ratio", 0.5)),
+                               demo=options.get("demo"))
         on_tick = None
         if early_table_retract_tick is not None:
             def on_tick(k, obs, cmd):  # the "table leaves before the grasp" failure case

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", default="demo", help="controller name passed to the runner (default demo)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="runner option (value parsed as JSON if possible), repeatable; part of the file name")
+    p.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
+                   help="demonstrator settings (DemoConfig fields) for --controller demo")
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1; 0 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run on Ray: 'local' (private instance), 'auto', 'HOST:PORT' or 'ray://HOST:PORT'")
@@ -86,6 +89,10 @@ def build_plan(args: argparse.Namespace):
     from twin.data.collect import paper_plan, plan_tasks
 
     options = _parse_options(args.option)
+    if args.demo_config:
+        from twin.control.cli import _demo_options
+
+        options["demo"] = _demo_options(args.demo_config, args.controller, "collect")
     if args.paper:
         if args.objects or args.orientations or args.seeds or args.seed_list:
             raise SystemExit("twin collect: --paper fixes objects, orientations and seeds; drop those options")
