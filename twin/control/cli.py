@@ -81,7 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         opts = {"backend": {"gui": bool(args.gui), "transducer": str(args.transducer or "")}, "checkpoint": args.checkpoint, "trial": args.trial,
                 "closed_loop_ratio": args.closed_loop_ratio}
         if args.demo_config:
-            opts["demo"] = _demo_options(args.demo_config, args.controller or "demo", "run")
+            opts["demo"] = demo_options_arg(args.demo_config, args.controller or "demo", "run")
         trial = run_sim_trial(obj, orient, args.seed, args.controller or "demo", ticks=ticks or 630,
                               evaluate=not args.no_eval, options=opts, progress=True)
         out = args.out or DEFAULT_TRIAL_DIR / f"run_sim_{obj}_{int(orient):03d}deg_s{args.seed:04d}.h5"
@@ -115,8 +115,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _demo_options(path: Path, controller: str, verb: str) -> dict:
-    """--demo-config: the validated DemoConfig as a task option dict (exits with the file and field on error)."""
+def demo_options_arg(path: Path, controller: str, verb: str) -> dict:
+    """A ``--demo-config`` argument of ``twin {verb}`` (run, eval, collect): the validated DemoConfig as a task
+    option dict; exits with one line naming the file and the field on a bad file."""
     from twin.config import ConfigError
     from twin.control.tasks import load_demo_options
 
@@ -150,7 +151,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.ticks:
         opts["ticks"] = args.ticks
     if args.demo_config:
-        opts["demo"] = _demo_options(args.demo_config, args.controller, "eval")
+        opts["demo"] = demo_options_arg(args.demo_config, args.controller, "eval")
         from twin.config import atomic_write_text, dumps_toml
 
         args.out.mkdir(parents=True, exist_ok=True)
