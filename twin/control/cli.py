@@ -81,7 +81,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         opts = {"backend": {"gui": bool(args.gui), "transducer": str(args.transducer or "")}, "checkpoint": args.checkpoint, "trial": args.trial,
                 "closed_loop_ratio": args.closed_loop_ratio}
         if args.demo_config:
-            opts["demo"] = demo_options_arg(args.demo_config, args.controller or "demo", "run")
+            from twin.config import config_to_dict
+
+            opts["demo"] = config_to_dict(load_demo_config_arg(args.demo_config, args.controller or "demo", "run"))
         trial = run_sim_trial(obj, orient, args.seed, args.controller or "demo", ticks=ticks or 630,
                               evaluate=not args.no_eval, options=opts, progress=True)
         out = args.out or DEFAULT_TRIAL_DIR / f"run_sim_{obj}_{int(orient):03d}deg_s{args.seed:04d}.h5"
@@ -115,16 +117,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def demo_options_arg(path: Path, controller: str, verb: str) -> dict:
-    """A ``--demo-config`` argument of ``twin {verb}`` (run, eval, collect): the validated DemoConfig as a task
-    option dict; exits with one line naming the file and the field on a bad file."""
-    from twin.config import ConfigError
-    from twin.control.tasks import load_demo_options
+def load_demo_config_arg(path: Path, controller: str, verb: str):
+    """A ``--demo-config`` argument of ``twin {verb}`` (run, eval, collect): the DemoConfig it holds (the rest of
+    the fields keep their defaults), validated; exits with one line naming the file and the field on a bad file.
+    A task carries it as ``options["demo"] = config_to_dict(...)``."""
+    from twin.config import ConfigError, load_config
+    from twin.control.demo import DemoConfig
 
     if controller != "demo":
         raise SystemExit(f"twin {verb}: --demo-config applies to --controller demo, not {controller!r}")
     try:
-        return load_demo_options(path)
+        return load_config(DemoConfig, path)
     except ConfigError as exc:
         raise SystemExit(f"twin {verb}: {exc}") from exc
 
@@ -151,11 +154,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.ticks:
         opts["ticks"] = args.ticks
     if args.demo_config:
-        opts["demo"] = demo_options_arg(args.demo_config, args.controller, "eval")
-        from twin.config import atomic_write_text, dumps_toml
+        from twin.config import config_to_dict, save_config
 
-        args.out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.out / "demo_config.toml", dumps_toml(opts["demo"]))
+        demo = load_demo_config_arg(args.demo_config, args.controller, "eval")
+        opts["demo"] = config_to_dict(demo)
+        save_config(demo, args.out / "demo_config.toml")
     tasks = []
     for obj in objects:
         spec = load_object_spec(obj)

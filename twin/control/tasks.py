@@ -15,15 +15,6 @@ from twin.control.loop import PAPER_TRIAL_TICKS, run_episode
 CONTROLLERS = ("demo", "hold", "replay", "policy")
 
 
-def load_demo_options(path: str | os.PathLike) -> dict[str, Any]:
-    """A demonstrator config TOML (fields of ``DemoConfig``; the rest keep their defaults), validated, as the
-    plain dict a task carries in ``options["demo"]``. ConfigError names the file and the field."""
-    from twin.config import config_to_dict, load_config
-    from twin.control.demo import DemoConfig
-
-    return config_to_dict(load_config(DemoConfig, path))
-
-
 def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = None,
                     trial: str | os.PathLike | None = None, closed_loop_ratio: float = 0.5,
                     device: str = "cpu", demo: dict[str, Any] | None = None):
@@ -36,7 +27,7 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
         from twin.config import config_from_dict
         from twin.control.demo import DemoConfig, ScriptedDemonstrator
 
-        return ScriptedDemonstrator(spec, config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
+        return ScriptedDemonstrator(spec, config_from_dict(DemoConfig, demo or {}, "demo options"))
     if name == "hold":
         from twin.control.replay import HoldController
 

@@ -90,9 +90,10 @@ def build_plan(args: argparse.Namespace):
 
     options = _parse_options(args.option)
     if args.demo_config:
-        from twin.control.cli import demo_options_arg
+        from twin.config import config_to_dict
+        from twin.control.cli import load_demo_config_arg
 
-        options["demo"] = demo_options_arg(args.demo_config, args.controller, "collect")
+        options["demo"] = config_to_dict(load_demo_config_arg(args.demo_config, args.controller, "collect"))
     if args.paper:
         if args.objects or args.orientations or args.seeds or args.seed_list:
             raise SystemExit("twin collect: --paper fixes objects, orientations and seeds; drop those options")
