@@ -4,6 +4,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from twin.control.demo import DemoConfig
 
 DEFAULT_TRIAL_DIR = Path("trials")
 
@@ -117,7 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def load_demo_config_arg(path: Path, controller: str, verb: str):
+def load_demo_config_arg(path: Path, controller: str, verb: str) -> DemoConfig:
     """A ``--demo-config`` argument of ``twin {verb}`` (run, eval, collect): the DemoConfig it holds (the rest of
     the fields keep their defaults), validated; exits with one line naming the file and the field on a bad file.
     A task carries it as ``options["demo"] = config_to_dict(...)``."""
