@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -35,3 +37,14 @@ def hand():
     from twin.hand import load_hand
 
     return load_hand()
+
+
+def _run_twin(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "twin", *args], cwd=cwd, capture_output=True, text=True,
+                          check=check)
+
+
+@pytest.fixture(scope="session")
+def twin_cli():
+    """``twin_cli(*args, cwd=DIR, check=True)``: run ``python -m twin ARGS`` in DIR, output captured."""
+    return _run_twin

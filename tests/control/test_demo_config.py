@@ -2,29 +2,21 @@
 eval folder; a bad file is one clear error naming the file and the field."""
 from __future__ import annotations
 
-import subprocess
-import sys
-
 from twin.config import load_config
 from twin.control.demo import DemoConfig
 from twin.data.trial import read_trial
-
-
-def _twin(*args, cwd, check=True):
-    return subprocess.run([sys.executable, "-m", "twin", *args], cwd=cwd, capture_output=True, text=True,
-                          check=check)
 
 
 def _touched_tick(trial) -> int:
     return next(t for t, _, note in trial.meta.extra["controller_log"] if note.startswith("touched"))
 
 
-def test_run_uses_the_demo_config_and_records_it(tmp_path):
+def test_run_uses_the_demo_config_and_records_it(tmp_path, twin_cli):
     (tmp_path / "demo.toml").write_text("touch_start_tick = 2\nmax_align_pulls = 1\n")
-    _twin("run", "--object", "corrugated_box", "--orientation", "45", "--ticks", "45", "--no-eval",
-          "--out", "a.h5", cwd=tmp_path)
-    _twin("run", "--object", "corrugated_box", "--orientation", "45", "--ticks", "45", "--no-eval",
-          "--out", "b.h5", "--demo-config", "demo.toml", cwd=tmp_path)
+    twin_cli("run", "--object", "corrugated_box", "--orientation", "45", "--ticks", "45", "--no-eval",
+             "--out", "a.h5", cwd=tmp_path)
+    twin_cli("run", "--object", "corrugated_box", "--orientation", "45", "--ticks", "45", "--no-eval",
+             "--out", "b.h5", "--demo-config", "demo.toml", cwd=tmp_path)
     a, b = read_trial(tmp_path / "a.h5"), read_trial(tmp_path / "b.h5")
     assert a.meta.extra["controller_config"]["touch_start_tick"] == DemoConfig().touch_start_tick == 4
     assert b.meta.extra["controller_config"]["touch_start_tick"] == 2
@@ -34,25 +26,25 @@ def test_run_uses_the_demo_config_and_records_it(tmp_path):
     assert _touched_tick(a) - _touched_tick(b) == 2
 
 
-def test_eval_saves_the_demo_config_next_to_its_tables(tmp_path):
+def test_eval_saves_the_demo_config_next_to_its_tables(tmp_path, twin_cli):
     (tmp_path / "demo.toml").write_text("settle_max_ticks = 0\n")
-    _twin("eval", "--objects", "stuffed_apple", "--seeds", "1", "--ticks", "5", "--demo-config", "demo.toml",
-          "--out", "ev", cwd=tmp_path)
+    twin_cli("eval", "--objects", "stuffed_apple", "--seeds", "1", "--ticks", "5", "--demo-config", "demo.toml",
+             "--out", "ev", cwd=tmp_path)
     saved = load_config(DemoConfig, tmp_path / "ev" / "demo_config.toml")
     assert saved.settle_max_ticks == 0 and saved.drag_pulls == DemoConfig().drag_pulls
     (trial_file,) = (tmp_path / "ev" / "trials").glob("*.h5")
     assert read_trial(trial_file).meta.extra["controller_config"]["settle_max_ticks"] == 0
 
 
-def test_collect_keeps_trials_of_another_demo_config_apart(tmp_path):
+def test_collect_keeps_trials_of_another_demo_config_apart(tmp_path, twin_cli):
     (tmp_path / "demo.toml").write_text("drag_pulls = 1\n")
-    plain = _twin("collect", "--objects", "sponge", "--out", "c", "--dry-run", cwd=tmp_path).stdout.split()
-    tuned = _twin("collect", "--objects", "sponge", "--out", "c", "--dry-run", "--demo-config", "demo.toml",
-                  cwd=tmp_path).stdout.split()
+    plain = twin_cli("collect", "--objects", "sponge", "--out", "c", "--dry-run", cwd=tmp_path).stdout.split()
+    tuned = twin_cli("collect", "--objects", "sponge", "--out", "c", "--dry-run", "--demo-config", "demo.toml",
+                     cwd=tmp_path).stdout.split()
     assert len(plain) == len(tuned) == 1 and plain != tuned  # the options hash is part of the file name
 
 
-def test_a_bad_demo_config_is_one_error_naming_the_file_and_field(tmp_path):
+def test_a_bad_demo_config_is_one_error_naming_the_file_and_field(tmp_path, twin_cli):
     cases = {"neg.toml": ("max_align_pulls = -1\n", "max_align_pulls"),
              "typo.toml": ("max_align_pull = 2\n", "max_align_pull"),
              "type.toml": ('drag_pulls = "two"\n', "drag_pulls")}
@@ -60,9 +52,9 @@ def test_a_bad_demo_config_is_one_error_naming_the_file_and_field(tmp_path):
         (tmp_path / name).write_text(text)
         for verb in (["run", "--ticks", "5"], ["eval", "--seeds", "1", "--ticks", "5", "--out", "ev"],
                      ["collect", "--objects", "sponge", "--out", "c", "--dry-run"]):
-            p = _twin(*verb, "--demo-config", name, cwd=tmp_path, check=False)
+            p = twin_cli(*verb, "--demo-config", name, cwd=tmp_path, check=False)
             assert p.returncode != 0, (verb, name)
             assert name in p.stderr and field in p.stderr and "Traceback" not in p.stderr, (verb, p.stderr)
-    p = _twin("eval", "--controller", "hold", "--demo-config", "neg.toml", "--out", "ev", cwd=tmp_path, check=False)
+    p = twin_cli("eval", "--controller", "hold", "--demo-config", "neg.toml", "--out", "ev", cwd=tmp_path, check=False)
     assert p.returncode != 0 and "--controller demo" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "ev").exists()  # nothing was run or written
