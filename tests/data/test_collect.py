@@ -39,6 +39,13 @@ def test_filenames_and_plans():
     assert a.filename() != b.filename() and a.filename() == TrialTask("sponge", 90, 0, options={"x": 1}).filename()
     with pytest.raises(ValueError):
         TrialTask("bad/name", 90, 0)
+    mine = TrialTask("my_box", 90, 0, object_toml='name = "corrugated_box"\n')  # an object file's text
+    assert mine.recorded_object() == "corrugated_box" and TrialTask.from_dict(mine.to_dict()) == mine
+    assert mine.filename().startswith("my_box_090deg_s0000_f") and "object_toml" not in TrialTask("a", 90, 0).to_dict()
+    with pytest.raises(ValueError, match="my_box"):
+        TrialTask("my_box", 90, 0, object_toml="name = \n")
+    with pytest.raises(ValueError, match="nosuch.toml"):
+        plan_tasks(["nosuch.toml"], 90, 1)
     tasks = plan_tasks(["a", "b"], [45, 90], 3)
     assert len(tasks) == 12 and tasks[0] == TrialTask("a", 45.0, 0) and tasks[-1] == TrialTask("b", 90.0, 2)
     assert [t.seed for t in plan_tasks("a", 90, [5, 7])] == [5, 7]

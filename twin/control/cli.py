@@ -39,7 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--controller", choices=["demo", "hold", "replay", "policy"], default="demo")
     e.add_argument("--checkpoint", type=Path)
     e.add_argument("--closed-loop-ratio", type=float, default=0.5)
-    e.add_argument("--objects", nargs="*", default=None, help="default: the 4 trained objects")
+    e.add_argument("--objects", nargs="*", default=None, metavar="NAME|FILE.toml",
+                   help="shipped names or object files (objects/*.toml format); default: the 4 trained objects")
     e.add_argument("--orientations", nargs="*", type=float, default=[45.0, 90.0, 135.0],
                    help="for long objects; short objects use one pose")
     e.add_argument("--seeds", type=int, default=5, help="trials per object × orientation")
@@ -147,7 +148,7 @@ SHORT_OBJECT_YAW_DEG = 90.0  # short objects are trained and tested at one pose 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from twin.control.evaluate import EvalRecord, success_table, table_markdown, write_tables
-    from twin.data.collect import TrialTask, collect
+    from twin.data.collect import TrialTask, collect, object_entry
     from twin.data.trial import read_meta
     from twin.sim.objects import load_object_spec
 
@@ -164,13 +165,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
         opts["demo"] = config_to_dict(demo)
         save_config(demo, args.out / "demo_config.toml")
     tasks = []
+    long_of: dict[str, bool] = {}
     for obj in objects:
-        spec = load_object_spec(obj)
+        spec = load_object_spec(obj)  # a bad name or object file: one error naming it, before any trial runs
+        try:
+            label, text = object_entry(obj)
+        except ValueError as exc:
+            raise SystemExit(f"twin eval: --objects: {exc}") from None
+        if label in long_of:
+            raise SystemExit(f"twin eval: --objects: {obj!r} gives the label {label!r} twice (rename the file)")
+        long_of[label] = spec.long
         orients = args.orientations if spec.long else [SHORT_OBJECT_YAW_DEG]
         for o in orients:
             for s in range(args.seeds):
-                tasks.append(TrialTask(object=obj, orientation_deg=float(o), seed=s, controller=args.controller,
-                                       options=dict(opts)))
+                tasks.append(TrialTask(object=label, orientation_deg=float(o), seed=s, controller=args.controller,
+                                       options=dict(opts), object_toml=text))
     trial_dir = args.out / "trials"
     report = collect(tasks, trial_dir, workers=args.workers, ray_address=args.ray, progress=True)
     records = []
@@ -179,8 +188,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if not p.exists():
             continue
         m = read_meta(p)
-        spec = load_object_spec(t.object)
-        records.append(EvalRecord(args.controller, t.object, t.orientation_deg if spec.long else None,
+        records.append(EvalRecord(args.controller, t.object, t.orientation_deg if long_of[t.object] else None,
                                   bool(m.success.get("success", False))))
     csv_path, md_path = write_tables(records, args.out, stem=f"success_{args.controller}")
     header, rows = success_table(records)

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -102,8 +103,15 @@ def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
     from twin.data.trial import write_trial
 
     opts = dict(getattr(task, "options", {}) or {})
-    trial = run_sim_trial(task.object, task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
-                          ticks=int(opts.pop("ticks", PAPER_TRIAL_TICKS)), evaluate=bool(opts.pop("evaluate", True)),
-                          options=opts)
+    with tempfile.TemporaryDirectory(prefix="twin_object_") as tmp:
+        obj = task.object
+        if getattr(task, "object_toml", ""):  # an object file of the user's travels as text: load it from a copy
+            obj = str(Path(tmp) / f"{task.object}.toml")
+            Path(obj).write_text(task.object_toml, encoding="utf-8")
+        trial = run_sim_trial(obj, task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
+                              ticks=int(opts.pop("ticks", PAPER_TRIAL_TICKS)), evaluate=bool(opts.pop("evaluate", True)),
+                              options=opts)
+    if getattr(task, "object_toml", ""):
+        trial.meta.extra["object_toml"] = task.object_toml  # the trial file keeps the object it ran (render reads it)
     write_trial(trial, Path(out_path))
     return {"path": str(out_path), "ticks": trial.n_ticks, **trial.meta.success}

@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (trial files, collect.toml, report)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's 240-trial plan (4 objects x 60; long ones at 45/90/135 deg)")
-    p.add_argument("--objects", nargs="+", metavar="NAME", help="objects (e.g. corrugated_box sponge)")
+    p.add_argument("--objects", nargs="+", metavar="NAME|FILE.toml",
+                   help="shipped objects (e.g. corrugated_box sponge) or object files (objects/*.toml format)")
     p.add_argument("--orientations", nargs="+", type=float, metavar="DEG", default=None,
                    help="initial object orientations in deg (default 90)")
     g = p.add_mutually_exclusive_group()
@@ -86,7 +87,7 @@ def _parse_options(items: list[str]) -> dict:
 
 
 def build_plan(args: argparse.Namespace):
-    from twin.data.collect import paper_plan, plan_tasks
+    from twin.data.collect import object_entry, paper_plan, plan_tasks
 
     options = _parse_options(args.option)
     if args.demo_config:
@@ -100,6 +101,11 @@ def build_plan(args: argparse.Namespace):
         return paper_plan(controller=args.controller, options=options)
     if not args.objects:
         raise SystemExit("twin collect: give --objects NAME ... or --paper")
+    from twin.sim.objects import load_object_spec
+
+    for obj in args.objects:  # a bad object file: one error naming it and the field, before any trial runs
+        if object_entry(obj)[1]:  # (plain names are the runner's business: --runner may know others)
+            load_object_spec(obj)
     seeds = args.seed_list if args.seed_list else (args.seeds if args.seeds else 1)
     return plan_tasks(args.objects, args.orientations or [90.0], seeds, controller=args.controller, options=options)
 

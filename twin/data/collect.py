@@ -42,6 +42,7 @@ import shutil
 import sys
 import tempfile
 import time
+import tomllib
 import traceback
 import zlib
 from collections import deque
@@ -90,6 +91,11 @@ class TrialTask:
 
     ``options`` are passed through to the runner (e.g. ``{"duration_s": 5.0}``); a non-empty
     ``options`` dict adds a short hash to the file name so different options never collide.
+
+    ``object`` names a shipped object (``objects/NAME.toml``). For an object file of the user's,
+    ``object_toml`` holds its text and ``object`` a label for file names and tables (see
+    :func:`object_entry`). The text travels with the task, so workers (Ray included) need no copy of
+    the file, and a hash of it in the file name keeps the trials of an edited file apart.
     """
 
     object: str
@@ -97,12 +103,18 @@ class TrialTask:
     seed: int
     controller: str = "demo"
     options: dict[str, Any] = field(default_factory=dict)
+    object_toml: str = ""
 
     def __post_init__(self) -> None:
         self.orientation_deg = float(self.orientation_deg)
         self.seed = int(self.seed)
         if not _NAME_OK.match(self.object):
             raise ValueError(f"TrialTask.object must be a simple name ([A-Za-z0-9_-]), got {self.object!r}")
+        if self.object_toml:
+            try:
+                tomllib.loads(self.object_toml)
+            except tomllib.TOMLDecodeError as exc:
+                raise ValueError(f"TrialTask.object_toml of {self.object!r} is not TOML ({exc})") from exc
         if not _NAME_OK.match(self.controller):
             raise ValueError(f"TrialTask.controller must be a simple name, got {self.controller!r}")
         if self.seed < 0:
@@ -118,16 +130,42 @@ class TrialTask:
         if self.options:
             blob = json.dumps(self.options, sort_keys=True, default=str).encode()
             name += f"_o{zlib.crc32(blob):08x}"
+        if self.object_toml:
+            name += f"_f{zlib.crc32(self.object_toml.encode()):08x}"
         return name + ".h5"
 
+    def recorded_object(self) -> str:
+        """The object name its trial file records: the ``name`` in ``object_toml``, else ``object``."""
+        if not self.object_toml:
+            return self.object
+        return str(tomllib.loads(self.object_toml).get("name", self.object))
+
     def to_dict(self) -> dict[str, Any]:
-        return {"object": self.object, "orientation_deg": self.orientation_deg, "seed": self.seed,
-                "controller": self.controller, "options": dict(self.options)}
+        d = {"object": self.object, "orientation_deg": self.orientation_deg, "seed": self.seed,
+             "controller": self.controller, "options": dict(self.options)}
+        if self.object_toml:
+            d["object_toml"] = self.object_toml
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrialTask":
         return cls(object=d["object"], orientation_deg=d["orientation_deg"], seed=d["seed"],
-                   controller=d.get("controller", "demo"), options=dict(d.get("options", {})))
+                   controller=d.get("controller", "demo"), options=dict(d.get("options", {})),
+                   object_toml=d.get("object_toml", ""))
+
+
+def object_entry(entry: str | os.PathLike) -> tuple[str, str]:
+    """``(label, object_toml)`` for one ``--objects`` entry: a shipped name -> ``(name, "")``; a path to
+    an object file (``*.toml``) -> (its stem, made a simple name; its text). ValueError names a missing
+    file. The file's fields are checked where the trial runs (``twin.sim.objects.load_object_spec``)."""
+    s = str(entry)
+    if not (s.endswith(".toml") or os.sep in s or "/" in s):
+        return s, ""
+    path = Path(s).expanduser()
+    if not path.is_file():
+        raise ValueError(f"{path}: object file not found")
+    label = re.sub(r"[^A-Za-z0-9_\-]", "_", path.stem).lstrip("_-") or "object"
+    return label, path.read_text(encoding="utf-8")
 
 
 def _seed_list(seeds: int | Iterable[int]) -> list[int]:
@@ -145,13 +183,16 @@ def plan_tasks(objects: Iterable[str] | str, orientations: Iterable[float] | flo
                controller: str = "demo", options: dict[str, Any] | None = None) -> list[TrialTask]:
     """The cartesian product objects x orientations x seeds (``seeds`` = a count N -> 0..N-1, or a list).
 
-    Ordered by object, orientation, seed. Raises ValueError on duplicates.
+    ``objects``: shipped names or paths to object files (see :func:`object_entry`). Ordered by object,
+    orientation, seed. Raises ValueError on duplicates.
     """
     objs = [objects] if isinstance(objects, str) else list(objects)
     oris = [float(orientations)] if isinstance(orientations, (int, float)) else [float(o) for o in orientations]
     if not objs or not oris:
         raise ValueError("plan_tasks: need at least one object and one orientation")
-    tasks = [TrialTask(o, a, s, controller, dict(options or {})) for o in objs for a in oris for s in _seed_list(seeds)]
+    entries = [object_entry(o) for o in objs]
+    tasks = [TrialTask(o, a, s, controller, dict(options or {}), text)
+             for o, text in entries for a in oris for s in _seed_list(seeds)]
     check_plan(tasks)
     return tasks
 
@@ -251,8 +292,8 @@ def resolve_runner(runner: str | Callable) -> Callable:
 def _meta_matches(info: TrialInfo, task: TrialTask) -> str | None:
     m = info.meta
     bad = []
-    if m.object != task.object:
-        bad.append(f"object {m.object!r} != {task.object!r}")
+    if m.object != task.recorded_object():
+        bad.append(f"object {m.object!r} != {task.recorded_object()!r}")
     if math.isfinite(m.orientation_deg) and abs(m.orientation_deg - task.orientation_deg) > 1e-6:  # NaN: not recorded
         bad.append(f"orientation_deg {m.orientation_deg} != {task.orientation_deg}")
     if m.seed != task.seed:

@@ -23,7 +23,9 @@ import contextlib
 import math
 import os
 import sys
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -141,15 +143,22 @@ def _oriented_hull(points: np.ndarray) -> np.ndarray:
     return faces
 
 
-def load_object_visual(name: str) -> tuple[Any, str | None]:
-    """``(ObjectSpec | None, warning | None)`` via ``twin.sim.objects.load_object_spec``."""
-    if not name:
+def load_object_visual(name: str, object_toml: str = "") -> tuple[Any, str | None]:
+    """``(ObjectSpec | None, warning | None)`` via ``twin.sim.objects.load_object_spec``: the object file
+    text a trial carries (``meta.extra["object_toml"]``, from ``twin collect``/``twin eval`` with an object
+    file) if any, else the shipped object ``name``."""
+    if not name and not object_toml:
         return None, None
     try:
         from twin.sim.objects import load_object_spec
     except ImportError as exc:
         return None, f"twin.sim.objects unavailable ({exc}); drawing object {name!r} as a neutral shape"
     try:
+        if object_toml:
+            with tempfile.TemporaryDirectory(prefix="twin_object_") as tmp:
+                path = Path(tmp) / f"{name or 'object'}.toml"
+                path.write_text(object_toml, encoding="utf-8")
+                return load_object_spec(path), None
         return load_object_spec(name), None
     except Exception as exc:  # noqa: BLE001 - any failure of another package's loader -> neutral box
         return None, f"object spec {name!r} not loaded ({type(exc).__name__}: {exc}); drawing a neutral shape"
@@ -244,7 +253,7 @@ class Scene:
 
     def _setup_object(self) -> None:
         p, cid, sim, meta = self.p, self.cid, self.trial.sim, self.trial.meta
-        spec, warn = load_object_visual(meta.object)
+        spec, warn = load_object_visual(meta.object, str((meta.extra or {}).get("object_toml", "")))
         if warn:
             self.warnings.append(warn)
         if sim.object_nodes_m is not None:

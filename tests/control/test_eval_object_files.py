@@ -1,0 +1,67 @@
+"""`twin eval` / `twin collect` with an object file of the user's (objects/*.toml format) instead of a shipped
+name: the trials run that object, the tables label it by the file's stem, the trial file keeps its text, and a
+bad file is one clear error naming the file and the field."""
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+from twin.data.trial import read_trial
+from twin.render.scene import load_object_visual
+
+SHIPPED = Path(__file__).resolve().parents[2] / "objects" / "stuffed_apple.toml"
+
+
+def _variant(tmp_path: Path, name: str, **fields: str) -> Path:
+    """A copy of the shipped stuffed apple with top-level ``fields`` replaced (TOML value text)."""
+    text = SHIPPED.read_text()
+    for k, v in fields.items():
+        text, n = re.subn(rf"(?m)^{k}\s*=.*$", f"{k} = {v}", text)
+        assert n == 1, k
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_eval_runs_an_object_file_and_labels_it_by_the_file(tmp_path, twin_cli):
+    path = _variant(tmp_path, "heavy_apple.toml", mass_kg="0.25", size_m="[0.05, 0.05, 0.05]")
+    twin_cli("eval", "--objects", str(path), "stuffed_apple", "--seeds", "1", "--ticks", "5", "--out", "ev",
+             cwd=tmp_path)
+    with open(tmp_path / "ev" / "success_demo.csv") as f:
+        labels = {row["object"] for row in csv.DictReader(f)}
+    assert labels == {"heavy_apple", "stuffed_apple"}
+    files = sorted((tmp_path / "ev" / "trials").glob("*.h5"))
+    (mine,) = [p for p in files if p.name.startswith("heavy_apple_")]
+    trial = read_trial(mine)
+    assert trial.meta.object == "stuffed_apple"  # the name inside the file
+    assert trial.meta.extra["object_toml"] == path.read_text()
+    params = trial.meta.params["scene"]
+    assert abs(params["mass_kg"] / params["mass_scale"] - 0.25) < 1e-9  # the sim ran the file's object
+    spec, warn = load_object_visual(trial.meta.object, trial.meta.extra["object_toml"])
+    assert warn is None and tuple(spec.size_m) == (0.05, 0.05, 0.05)  # the render draws it, not the shipped one
+
+
+def test_collect_keeps_an_edited_object_file_apart_and_runs_it_from_the_text(tmp_path, twin_cli):
+    path = _variant(tmp_path, "my apple.toml", mass_kg="0.2")
+    first = twin_cli("collect", "--objects", str(path), "--out", "c", "--dry-run", cwd=tmp_path).stdout.split()
+    _variant(tmp_path, "my apple.toml", mass_kg="0.3")
+    edited = twin_cli("collect", "--objects", str(path), "--out", "c", "--dry-run", cwd=tmp_path).stdout.split()
+    assert len(first) == len(edited) == 1 and first != edited  # a hash of the text is part of the file name
+    assert first[0].startswith("my_apple_090deg_s0000_f")
+    twin_cli("collect", "--objects", str(path), "--out", "c", "--workers", "1", "--option", "ticks=3",
+             "--no-progress", cwd=tmp_path)
+    path.unlink()  # the trial file keeps the object it ran
+    (done,) = (tmp_path / "c").glob("*.h5")
+    assert read_trial(done).meta.extra["object_toml"].count("mass_kg = 0.3") == 1
+
+
+def test_a_bad_object_file_is_one_error_naming_the_file_and_field(tmp_path, twin_cli):
+    bad = _variant(tmp_path, "bad.toml", mass_kg="-1.0")
+    for verb in (["eval", "--seeds", "1", "--ticks", "5", "--out", "ev"],
+                 ["collect", "--out", "c", "--dry-run"]):
+        for obj, words in ((str(bad), ("bad.toml", "mass_kg")), (str(tmp_path / "nosuch.toml"), ("nosuch.toml",))):
+            p = twin_cli(*verb, "--objects", obj, cwd=tmp_path, check=False)
+            assert p.returncode != 0, (verb, obj)
+            assert all(w in p.stderr for w in words) and "Traceback" not in p.stderr, (verb, p.stderr)
+    assert not (tmp_path / "ev").exists() and not (tmp_path / "c").exists()  # nothing was run or written
