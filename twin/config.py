@@ -22,7 +22,10 @@ import json
 import math
 import os
 import tempfile
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the tomli backport (a dependency there)
+    import tomli as tomllib
 import types
 import typing
 from pathlib import Path

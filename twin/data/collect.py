@@ -42,7 +42,10 @@ import shutil
 import sys
 import tempfile
 import time
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the tomli backport (a dependency there)
+    import tomli as tomllib
 import traceback
 import zlib
 from collections import deque

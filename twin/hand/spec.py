@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import csv
 import math
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the tomli backport (a dependency there)
+    import tomli as tomllib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import lru_cache
