@@ -160,7 +160,8 @@ class TrialTask:
 def object_entry(entry: str | os.PathLike) -> tuple[str, str]:
     """``(label, object_toml)`` for one ``--objects`` entry: a shipped name -> ``(name, "")``; a path to
     an object file (``*.toml``) -> (its stem, made a simple name; its text). ValueError names a missing
-    file. The file's fields are checked where the trial runs (``twin.sim.objects.load_object_spec``)."""
+    file. Its fields are checked by ``twin.sim.objects.load_object_spec`` (the CLIs call it before planning;
+    the trial's world calls it again)."""
     s = str(entry)
     if not (s.endswith(".toml") or os.sep in s or "/" in s):
         return s, ""
