@@ -168,10 +168,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     long_of: dict[str, bool] = {}
     for obj in objects:
         spec = load_object_spec(obj)  # a bad name or object file: one error naming it, before any trial runs
-        try:
-            label, text = object_entry(obj)
-        except ValueError as exc:
-            raise SystemExit(f"twin eval: --objects: {exc}") from None
+        label, text = object_entry(obj)
         if label in long_of:
             raise SystemExit(f"twin eval: --objects: {obj!r} gives the label {label!r} twice (rename the file)")
         long_of[label] = spec.long

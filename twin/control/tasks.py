@@ -4,8 +4,8 @@
 """
 from __future__ import annotations
 
+import contextlib
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -102,16 +102,15 @@ def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
     ``options``; writes one trial file atomically to ``out_path`` and returns a summary."""
     from twin.data.trial import write_trial
 
+    from twin.sim.objects import object_file
+
     opts = dict(getattr(task, "options", {}) or {})
-    with tempfile.TemporaryDirectory(prefix="twin_object_") as tmp:
-        obj = task.object
-        if getattr(task, "object_toml", ""):  # an object file of the user's travels as text: load it from a copy
-            obj = str(Path(tmp) / f"{task.object}.toml")
-            Path(obj).write_text(task.object_toml, encoding="utf-8")
-        trial = run_sim_trial(obj, task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
+    text = getattr(task, "object_toml", "")  # an object file of the user's travels as text: run it from a copy
+    with (object_file(text, task.object) if text else contextlib.nullcontext(task.object)) as obj:
+        trial = run_sim_trial(str(obj), task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
                               ticks=int(opts.pop("ticks", PAPER_TRIAL_TICKS)), evaluate=bool(opts.pop("evaluate", True)),
                               options=opts)
-    if getattr(task, "object_toml", ""):
-        trial.meta.extra["object_toml"] = task.object_toml  # the trial file keeps the object it ran (render reads it)
+    if text:
+        trial.meta.extra["object_toml"] = text  # the trial file keeps the object it ran (render reads it)
     write_trial(trial, Path(out_path))
     return {"path": str(out_path), "ticks": trial.n_ticks, **trial.meta.success}

@@ -87,7 +87,7 @@ def _parse_options(items: list[str]) -> dict:
 
 
 def build_plan(args: argparse.Namespace):
-    from twin.data.collect import object_entry, paper_plan, plan_tasks
+    from twin.data.collect import paper_plan, plan_tasks
 
     options = _parse_options(args.option)
     if args.demo_config:
@@ -101,10 +101,10 @@ def build_plan(args: argparse.Namespace):
         return paper_plan(controller=args.controller, options=options)
     if not args.objects:
         raise SystemExit("twin collect: give --objects NAME ... or --paper")
-    from twin.sim.objects import load_object_spec
+    from twin.sim.objects import is_object_path, load_object_spec
 
     for obj in args.objects:  # a bad object file: one error naming it and the field, before any trial runs
-        if object_entry(obj)[1]:  # (plain names are the runner's business: --runner may know others)
+        if is_object_path(obj):  # (plain names are the runner's business: --runner may know others)
             load_object_spec(obj)
     seeds = args.seed_list if args.seed_list else (args.seeds if args.seeds else 1)
     return plan_tasks(args.objects, args.orientations or [90.0], seeds, controller=args.controller, options=options)

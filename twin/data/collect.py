@@ -162,8 +162,10 @@ def object_entry(entry: str | os.PathLike) -> tuple[str, str]:
     an object file (``*.toml``) -> (its stem, made a simple name; its text). ValueError names a missing
     file. Its fields are checked by ``twin.sim.objects.load_object_spec`` (the CLIs call it before planning;
     the trial's world calls it again)."""
+    from twin.sim.objects import is_object_path
+
     s = str(entry)
-    if not (s.endswith(".toml") or os.sep in s or "/" in s):
+    if not is_object_path(s):
         return s, ""
     path = Path(s).expanduser()
     if not path.is_file():
@@ -296,8 +298,9 @@ def resolve_runner(runner: str | Callable) -> Callable:
 def _meta_matches(info: TrialInfo, task: TrialTask) -> str | None:
     m = info.meta
     bad = []
-    if m.object != task.recorded_object():
-        bad.append(f"object {m.object!r} != {task.recorded_object()!r}")
+    want = task.recorded_object()
+    if m.object != want:
+        bad.append(f"object {m.object!r} != {want!r}")
     if math.isfinite(m.orientation_deg) and abs(m.orientation_deg - task.orientation_deg) > 1e-6:  # NaN: not recorded
         bad.append(f"orientation_deg {m.orientation_deg} != {task.orientation_deg}")
     if m.seed != task.seed:

@@ -23,9 +23,7 @@ import contextlib
 import math
 import os
 import sys
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -150,14 +148,12 @@ def load_object_visual(name: str, object_toml: str = "") -> tuple[Any, str | Non
     if not name and not object_toml:
         return None, None
     try:
-        from twin.sim.objects import load_object_spec
+        from twin.sim.objects import load_object_spec, object_file
     except ImportError as exc:
         return None, f"twin.sim.objects unavailable ({exc}); drawing object {name!r} as a neutral shape"
     try:
         if object_toml:
-            with tempfile.TemporaryDirectory(prefix="twin_object_") as tmp:
-                path = Path(tmp) / f"{name or 'object'}.toml"
-                path.write_text(object_toml, encoding="utf-8")
+            with object_file(object_toml, name) as path:
                 return load_object_spec(path), None
         return load_object_spec(name), None
     except Exception as exc:  # noqa: BLE001 - any failure of another package's loader -> neutral box

@@ -22,7 +22,10 @@ File format (all lengths in m, object frame: x = the long axis, z up, origin = b
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -198,10 +201,27 @@ def list_objects() -> list[str]:
     return sorted(p.stem for p in objects_dir().glob("*.toml"))
 
 
+def is_object_path(name_or_path: str | os.PathLike) -> bool:
+    """Whether an object argument is a path to an object file (``*.toml`` or with a separator), not a
+    shipped name."""
+    s = str(name_or_path)
+    return s.endswith(".toml") or os.sep in s or "/" in s
+
+
+@contextlib.contextmanager
+def object_file(object_toml: str, name: str = "object") -> Iterator[Path]:
+    """A temporary ``NAME.toml`` holding an object file's text (as trials carry it), for
+    :func:`load_object_spec` or a scene's ``object``; removed on exit."""
+    with tempfile.TemporaryDirectory(prefix="twin_object_") as tmp:
+        path = Path(tmp) / f"{name or 'object'}.toml"
+        path.write_text(object_toml, encoding="utf-8")
+        yield path
+
+
 def load_object_spec(name_or_path: str | os.PathLike) -> ObjectSpec:
     """Load and validate one object (a shipped name such as ``"sponge"`` or a path to a TOML file)."""
     s = str(name_or_path)
-    path = Path(s) if (s.endswith(".toml") or os.sep in s) else objects_dir() / f"{s}.toml"
+    path = Path(s) if is_object_path(s) else objects_dir() / f"{s}.toml"
     if not path.is_file():
         raise ObjectSpecError(f"{path}: object file not found (known: {', '.join(list_objects())})")
     try:
