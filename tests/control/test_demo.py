@@ -19,6 +19,9 @@ def test_config_round_trip_and_validation(tmp_path):
     assert load_config(DemoConfig, tmp_path / "demo.toml") == cfg
     with pytest.raises(ValueError):
         DemoConfig(soft_lead_scale=0.0).validate()
+    for bad in ({"fence_pulls": -1}, {"high_hook_m": 0.0}, {"off_centre_squeeze_m": -0.01}):
+        with pytest.raises(ValueError):
+            DemoConfig(**bad).validate()
     with pytest.raises(ValueError):
         DemoConfig(soft_grasp_scale=0.0).validate()
 
@@ -125,11 +128,25 @@ def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
     # the far end in; a still thumb (couple_push_m = 0) lets the pulls turn the bag about its near end, slower
     err = {}
     for push in (0.015, 0.0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, couple_push_m=push) as (b, ctrl, _):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, couple_push_m=push, fence_pulls=0) as (b, ctrl, _):
             err[push] = abs(object_yaw_deg(b.observe().privileged.object_pose[3:]) - 90.0)
         notes = [note for _, _, note in ctrl.log]
         assert any("the thumb pushes the near end" in n for n in notes) == (push > 0), notes
     assert err[0.015] <= 8.0 < 10.0 <= err[0.0], err
+
+
+@pytest.mark.slow
+def test_soft_bag_at_135_is_turned_about_a_finger_fence():
+    # the first alignment pull is a fence push: the finger holds behind the far face while the thumb pushes the
+    # near end out, so the bag turns about the fence point; the couple pull (fence off) turns it far less
+    turn = {}
+    for fence in (1, 0):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, fence_pulls=fence) as (_, ctrl, ep):
+            yaw = [object_yaw_deg(p[3:]) for p in ep.trial.sim.object_pose]
+        t0, first = next((t, n) for t, _, n in ctrl.log if n.startswith("align pull"))
+        assert ("holds; the thumb pushes the near end" in first) == bool(fence), ctrl.log
+        turn[fence] = yaw[t0] - yaw[-1]
+    assert turn[1] >= 20.0 and turn[1] >= turn[0] + 10.0, turn  # measured 28° against 8°
 
 
 @pytest.mark.slow

@@ -18,7 +18,11 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    thumb pushes the near face back out (where it reaches: yaw < 90°), and when the near end lies on
    the thumb's side (yaw > 90°) the thumb waits behind it, placed there before the touch; for a soft
    object it also pushes that end out during each pull, a couple that turns the object about its
-   centre (the soft bag, turned about its near end, ends under the palm).
+   centre (the soft bag, turned about its near end, ends under the palm). The first such pull on a
+   soft object is a fence push (``fence_pulls``): the finger only holds behind the far face, stiffly,
+   while the thumb pushes the near end out, so the object turns about the fence point; the pulls
+   after it shorten with the remaining error (``fine_pull_deg``). An alignment pull for which no finger
+   reaches behind the far face at ``hook_height_m`` hooks higher (``high_hook_m``), which reaches further.
 3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
    that waited behind the near end first moves to the object's centre line); index + middle + ring
    hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is
@@ -37,7 +41,8 @@ line, it comes in low along a line behind the near face (``thumb_entry_low``).
 
 Soft objects use a smaller leader lead while pulling (weaker force: ``soft_lead_scale``) and slower
 motions (``soft_time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
-weak force"), but the full grasp squeeze (``soft_grasp_scale``): "in all cases, the object is firmly
+weak force"), but the full grasp squeeze (``soft_grasp_scale``, and a deeper finger overshoot,
+``off_centre_squeeze_m`` for a long one pinched off its centre): "in all cases, the object is firmly
 grasped by all fingers".
 
 Deterministic: the output is a function of the observation sequence and ``reset(info)`` only.
@@ -86,6 +91,10 @@ class DemoConfig:
     hook_clearance_m: float = 0.014      # fingertip-frame x behind the far face
     hook_height_m: float = 0.03         # fingertip-frame z above the table top during the pull
     pull_height_frac: float = 0.6        # ... but at most this fraction of the object's height
+    high_hook_m: float | None = 0.045    # an alignment pull where no finger reaches behind the far face at
+                                         # hook_height_m hooks this high instead (a finger reaches ~1.5 cm further at
+                                         # 4.5 cm than at 3 cm; None = off). Drag pulls keep hook_height_m
+    high_hook_frac: float = 0.8          # ... but at most this fraction of the object's height
     approach_height_m: float = 0.03      # extra height above the hook before lowering onto it
     drag_end_x_m: float = 0.035          # fingertip x at the end of a pull (world, m), at the latest
     object_stop_x_m: float = 0.015       # a drag pull ends when the object's near (-x) side would be here
@@ -103,6 +112,14 @@ class DemoConfig:
                                          # side (yaw > 90°)
     couple_push_m: float = 0.015         # ... and, for a soft object, pushes the near end this far out (+x) during
                                          # each pull (0 = a still stop)
+    fence_pulls: int = 1                 # soft, thumb behind the near end: in the first this many alignment pulls the
+                                         # finger only holds behind the far face (a fence, at the full rigid-object
+                                         # lead) while the thumb pushes the near end out to fence_push_max_x_m: a turn
+                                         # about the fence point, not about the near end (0 = off)
+    fence_push_max_x_m: float = 0.015    # ... (world x) as far as the thumb reaches
+    fence_pull_m: float = 0.01           # ... the fence finger pulls this far (presses the face)
+    fine_pull_deg: float = 25.0          # after a fence pull, alignment pulls shorten to align_pull_length_m x
+                                         # min(1, |yaw - 90°| / this) (0 = off): the fence turn leaves a small error
     stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
     near_end_stop_first: bool = True     # ... and takes that place before the touch (the touch draws the object in)
     near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
@@ -143,6 +160,9 @@ class DemoConfig:
     thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
     finger_lift_m: float = 0.01          # ... and up
+    off_centre_squeeze_m: float = 0.04   # ... for a soft long object pinched off its centre: the thumb's line more than
+    off_centre_m: float = 0.025          # this far (y) from the object's centre; its overhang sags and levers it out
+                                         # (3 cm let the aligned bag at 135° slip out when the table left)
     squeeze_balance: bool = True         # long objects: scale the finger squeezes so they pull on the thumb's line
     squeeze_boost_max: float = 1.5       # fingers balancing an off-centre pinch squeeze up to this much more
     thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
@@ -173,6 +193,12 @@ class DemoConfig:
             raise ValueError("lead_rad must be > 0 and soft_lead_scale in (0, 1]")
         if self.soft_time_scale < 1:
             raise ValueError("soft_time_scale must be >= 1")
+        if self.fence_pulls < 0 or self.fence_pull_m < 0 or self.fine_pull_deg < 0:
+            raise ValueError("fence_pulls, fence_pull_m and fine_pull_deg must be >= 0")
+        if self.high_hook_m is not None and (self.high_hook_m <= 0 or not 0 < self.high_hook_frac <= 1):
+            raise ValueError("high_hook_m must be > 0 (or None) and high_hook_frac in (0, 1]")
+        if self.off_centre_squeeze_m < 0 or self.off_centre_m < 0:
+            raise ValueError("off_centre_squeeze_m and off_centre_m must be >= 0")
 
 
 @dataclass
@@ -186,6 +212,7 @@ class _Segment:
     lead_rad: float
     tag: str
     squeeze: np.ndarray | None = None  # (16,) extra leader offset added on top (grasp)
+    full_lead: bool = False  # keep lead_rad on a soft object too (else scaled by soft_lead_scale)
 
     def at(self, t: int) -> np.ndarray:
         s = 1.0 if self.t1 <= self.t0 else min(1.0, max(0.0, (t - self.t0) / (self.t1 - self.t0)))
@@ -239,6 +266,7 @@ class ScriptedDemonstrator:
         self._stop: np.ndarray | None = None  # where the thumb tip waits as the backstop (world m)
         self._recentred = False
         self._pushed_out = False
+        self._fenced = False  # a fence pull (soft, thumb behind the near end) has turned the object
         self._touch_planned = False
         self._fp: np.ndarray | None = None
         # object position (3,) m at the last settle_wait_ticks + 1 observations
@@ -258,7 +286,7 @@ class ScriptedDemonstrator:
             self._plan(t, q, obs)
         seg = self._current(t)
         target = seg.at(t)
-        lead = seg.lead_rad * (self.config.soft_lead_scale if self.soft else 1.0)
+        lead = seg.lead_rad * (self.config.soft_lead_scale if self.soft and not seg.full_lead else 1.0)
         cmd = q + np.clip(target - q, -lead, lead)
         if seg.squeeze is not None:
             ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
@@ -306,13 +334,13 @@ class ScriptedDemonstrator:
         self._fp = pts if self.nodes is None else np.concatenate([pts, self.nodes], 0)
         return self._fp
 
-    def _pull_height(self, h_m: float | None = None) -> float:
+    def _pull_height(self, h_m: float | None = None, frac: float | None = None) -> float:
         """Height (m above the table) for a tip pulling or pinching the object: ``h_m`` (default
         ``hook_height_m``), but at most ``pull_height_frac`` of the object's height, so low objects
         are held below their top, not over it."""
         c = self.config
         h = c.hook_height_m if h_m is None else h_m
-        return min(h, c.pull_height_frac * max(self._top_z() - self.table_z, 1e-3))
+        return min(h, (c.pull_height_frac if frac is None else frac) * max(self._top_z() - self.table_z, 1e-3))
 
     def _top_z(self) -> float:
         pts = self._footprint()
@@ -378,10 +406,10 @@ class ScriptedDemonstrator:
         return self.segments[-1]
 
     def _add(self, t0: int, dur: int, q0: np.ndarray, q1: np.ndarray, tag: str, lead: float | None = None,
-             squeeze: np.ndarray | None = None) -> int:
+             squeeze: np.ndarray | None = None, full_lead: bool = False) -> int:
         dur = max(1, int(dur))
         self.segments.append(_Segment(t0, t0 + dur, np.array(q0, float), np.array(q1, float),
-                                      self.config.lead_rad if lead is None else lead, tag, squeeze))
+                                      self.config.lead_rad if lead is None else lead, tag, squeeze, full_lead))
         return t0 + dur
 
     def _ticks(self, n: int) -> int:
@@ -525,6 +553,16 @@ class ScriptedDemonstrator:
         c = self.config
         return c.near_end_stop_deg > 0 and self.yaw - 90.0 >= c.near_end_stop_deg
 
+    def _hook_heights(self) -> list[float]:
+        """Alignment-pull hook heights (m above the table) to try in order: the normal one, then ``high_hook_m``."""
+        c = self.config
+        hs = [self._pull_height()]
+        if c.high_hook_m is not None:
+            h = self._pull_height(c.high_hook_m, c.high_hook_frac)
+            if h > hs[0] + 1e-3:
+                hs.append(h)
+        return hs
+
     def _hook(self, finger: str, q0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(q above the hook, q at the hook, hook point) for ``finger`` or None if not reachable."""
         c = self.config
@@ -581,16 +619,19 @@ class ScriptedDemonstrator:
         err = self.yaw - 90.0
         pref = "middle" if abs(err) < c.middle_band_deg else ("index" if err < 0 else "ring")
         best = None
-        for f in (pref,) + tuple(x for x in FINGERS if x != pref):
-            for frac in np.linspace(0.95, 0.25, 8):
-                contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
-                hook = contact + n * c.hook_clearance_m
-                hook[2] = self.table_z + self._pull_height()
-                q_hook, res = self.ik(f, hook, q_rest)
-                if res <= c.max_reach_error_m:
-                    if best is None or frac > best[0] + 1e-9:
-                        best = (frac, f, hook, q_hook)
-                    break
+        for h in self._hook_heights():
+            for f in (pref,) + tuple(x for x in FINGERS if x != pref):
+                for frac in np.linspace(0.95, 0.25, 8):
+                    contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
+                    hook = contact + n * c.hook_clearance_m
+                    hook[2] = self.table_z + h
+                    q_hook, res = self.ik(f, hook, q_rest)
+                    if res <= c.max_reach_error_m:
+                        if best is None or frac > best[0] + 1e-9:
+                            best = (frac, f, hook, q_hook)
+                        break
+            if best is not None:
+                break
         if best is None:
             return False
         frac, f, hook, q_hook = best
@@ -599,11 +640,23 @@ class ScriptedDemonstrator:
         d = -n
         if self._stop is not None:  # turning about the near end on the thumb: pull straight in (no lateral drift)
             d = (1.0 - c.stopped_pull_x) * d + c.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
-        end = hook + d / max(np.linalg.norm(d), 1e-9) * c.align_pull_length_m
+        near_end_side = self._stop is not None and (self._stop[1] - self.obj_pose[1]) * err > 0
+        fence = self.soft and near_end_side and self.align_pulls < c.fence_pulls
+        length = c.align_pull_length_m
+        if self._fenced and c.fine_pull_deg > 0:
+            length *= min(1.0, abs(err) / c.fine_pull_deg)
+        end = hook + d / max(np.linalg.norm(d), 1e-9) * (c.fence_pull_m if fence else length)
         hooks = {f: (q_above, q_hook, hook, end)}
         note = ""
-        near_end_side = self._stop is not None and (self._stop[1] - self.obj_pose[1]) * err > 0
-        if self.soft and near_end_side and c.couple_push_m > 0:
+        if fence:
+            push = self._stop.copy()
+            push[0] = max(push[0], c.fence_push_max_x_m)
+            _, res = self.ik("thumb", push, q_from)
+            if res <= c.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
+                hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
+                note = f", holds; the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
+                self._fenced = True
+        elif self.soft and near_end_side and c.couple_push_m > 0:
             # soft: the waiting thumb pushes the near end out while the finger pulls the far end in, a couple that
             # turns the object about its centre; turned about its near end, the soft bag is swept under the palm
             # (only where the thumb's +x push turns the object the right way: on the near end's side)
@@ -614,7 +667,7 @@ class ScriptedDemonstrator:
                 hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
                 note = f", the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
         self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length){note}")
-        self._schedule_pull(t, q_from, q_rest, hooks, False, thumb_stays="thumb" in hooks)
+        self._schedule_pull(t, q_from, q_rest, hooks, False, thumb_stays="thumb" in hooks, full_lead=fence)
         if "thumb" in hooks:
             self._stop = hooks["thumb"][3].copy()  # the thumb waits where its push ended
         return True
@@ -656,9 +709,10 @@ class ScriptedDemonstrator:
         return False
 
     def _schedule_pull(self, t: int, q_from: np.ndarray, q_rest: np.ndarray, hooks: dict, final: bool,
-                       thumb_stays: bool = False) -> None:
+                       thumb_stays: bool = False, full_lead: bool = False) -> None:
         """reach above the hooks -> lower onto them -> pull each tip straight to its end point (IK
-        waypoints) -> lift and straighten (unless ``final``: the grasp starts from the hooked pose)."""
+        waypoints) -> lift and straighten (unless ``final``: the grasp starts from the hooked pose).
+        ``full_lead``: the pull keeps the rigid-object lead on a soft object (a stiff fence)."""
         c = self.config
         q_above, q_hook = q_rest.copy(), q_rest.copy()
         for f, (qa, qh, _, _) in hooks.items():
@@ -706,7 +760,7 @@ class ScriptedDemonstrator:
         t = self._add(t, self._ticks(c.lower_ticks), q_above, q_hook, "lower", lead=0.2)
         prev = q_hook
         for w in ways:
-            t = self._add(t, self._ticks(c.drag_ticks / n_way), prev, w, "pull")
+            t = self._add(t, self._ticks(c.drag_ticks / n_way), prev, w, "pull", full_lead=full_lead)
             prev = w
         if final:
             return
@@ -867,15 +921,18 @@ class ScriptedDemonstrator:
         q = np.array(q_from, dtype=np.float64)
         sq = np.zeros(16)
         w = self._squeeze_weights(q)
+        off = abs(float(self.obj_pose[1]) - float(self._stop[1])) if self._stop is not None else 0.0
+        squeeze_m = c.off_centre_squeeze_m if self.soft and self.long and off > c.off_centre_m else c.finger_squeeze_m
         for f in FINGERS:  # overshoot of each hooked tip toward the palm and up
             tip = self.tip_world(q, f)
-            qf, _ = self.ik(f, tip + w[f] * np.array([-c.finger_squeeze_m, 0.0, c.finger_lift_m]), q)
+            qf, _ = self.ik(f, tip + w[f] * np.array([-squeeze_m, 0.0, c.finger_lift_m]), q)
             idx = list(FINGER_JOINTS[f])
             sq[idx] = qf[idx] - q[idx]
         if self._stop is not None:
             q_in, _ = self.ik("thumb", self._stop + np.array([c.thumb_squeeze_m, 0.0, 0.0]), q)
             sq[12:16] = q_in[12:16] - q[12:16]
-        self._note(t, f"pinch at yaw {self.yaw:.1f}°, object x {self.obj_pose[0]:.3f} m, squeeze "
+        self._note(t, f"pinch at yaw {self.yaw:.1f}°, object ({self.obj_pose[0]:.3f}, {self.obj_pose[1]:.3f}) m, "
+                      f"{off:.3f} m off the thumb's line, finger overshoot {1e3 * squeeze_m:.0f} mm, squeeze "
                       + ", ".join(f"{f} {w[f]:.2f}" for f in FINGERS) + ", "
                       f"near face {float(self._footprint()[:, 0].min()):.3f} m")
         t = self._add(t, self._ticks(c.squeeze_ticks), q, q, "squeeze", squeeze=sq)
