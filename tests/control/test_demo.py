@@ -179,12 +179,13 @@ def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
 
 
 @pytest.mark.slow
-def test_a_soft_bag_near_the_wrist_is_pushed_out_before_the_pinch():
-    # bag at 45°, seed 2: aligned, but dragged to x ~0.04 m; pinched there it drops when the table leaves.
-    # The thumb first pushes it out toward x 0.05 m, then the final pull brings it back onto the thumb
+@pytest.mark.parametrize("obj, seed", [("pet_bottle_bag", 2), ("corrugated_box", 1)])
+def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
+    # at 45°, aligned, but dragged to x ~0.04 m (the bag) or 0.02 m (the box); pinched there it drops when the
+    # table leaves. The thumb first pushes it out toward x 0.05 m, then the final pull brings it back onto the thumb
     ok = {}
     for x_min in (0.05, None):
-        trial = run_sim_trial("pet_bottle_bag", 45.0, 2, "demo", options={"demo": {"soft_grasp_min_x_m": x_min}})
+        trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"grasp_min_x_m": x_min}})
         ok[x_min] = trial.meta.success["success"]
         notes = [n for _, _, n in trial.meta.extra["controller_log"]]
         assert any("the thumb pushes it" in n for n in notes) == (x_min is not None), notes

@@ -132,9 +132,10 @@ class DemoConfig:
     settle_wait_ticks: int = 4           # ... in waits of this many ticks
     settle_move_m: float = 0.0015        # ... at rest: moved at most this far over one wait
     settle_lift_m: float = 0.004         # ... and at most this far above its starting height
-    soft_grasp_min_x_m: float | None = 0.05  # soft objects: before the final pull, the thumb pushes an object whose
-                                         # centre lies nearer the wrist (world x) out to here, where it reaches
-                                         # (a soft bag pinched at x 0.037 m dropped at once; None = off)
+    grasp_min_x_m: float | None = 0.05   # before the final pull, the thumb pushes an object whose centre lies nearer
+                                         # the wrist (world x) out to here, where it reaches (a soft bag pinched at
+                                         # x 0.037 m dropped at once, and so did the box at 45° near x 0.02 m on
+                                         # pybullet 3.2.7; None = off)
     push_out_ticks: int = 10             # ... over this long
     # --- grasp (phase 4): a pinch between the hooked fingers (far face) and the thumb (near face)
     grasp_deadline_tick: int = 470       # the final (hooking) drag pull starts at the latest here
@@ -490,7 +491,7 @@ class ScriptedDemonstrator:
             # the final (hooking) pull starts by the grasp deadline: if the next one could not, this one is final
             next_start = t + self._ticks(c.reach_ticks + c.lower_ticks + c.drag_ticks + c.release_ticks)
             final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop() or next_start > c.grasp_deadline_tick
-            if final and self.soft and not self._pushed_out and self._plan_push_out(t, last):
+            if final and not self._pushed_out and self._plan_push_out(t, last):
                 return
             if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
                 self.drag_pulls_done += 1
@@ -508,14 +509,14 @@ class ScriptedDemonstrator:
         self.segments.append(_Segment(t, t + 10_000, s.q1, s.q1, s.lead_rad, "hold", s.squeeze))
 
     def _plan_push_out(self, t: int, q: np.ndarray) -> bool:
-        """Before the final pull on a soft object: if its centre lies nearer the wrist than
-        ``soft_grasp_min_x_m`` (world x), the thumb (the backstop) pushes it out by the difference, as far
+        """Before the final pull: if the object's centre lies nearer the wrist than
+        ``grasp_min_x_m`` (world x), the thumb (the backstop) pushes it out by the difference, as far
         as the thumb reaches, and stays there as the new backstop. True: a push was planned."""
         c = self.config
         self._pushed_out = True
-        if c.soft_grasp_min_x_m is None:  # (the drag phase has placed the backstop: self._stop is set)
+        if c.grasp_min_x_m is None:  # (the drag phase has placed the backstop: self._stop is set)
             return False
-        d = min(c.soft_grasp_min_x_m - float(self.obj_pose[0]), c.thumb_max_x_m - float(self._stop[0]))
+        d = min(c.grasp_min_x_m - float(self.obj_pose[0]), c.thumb_max_x_m - float(self._stop[0]))
         if d < 0.005:
             return False
         stop = self._stop + np.array([d, 0.0, 0.0])
