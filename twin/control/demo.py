@@ -337,8 +337,8 @@ class ScriptedDemonstrator:
 
     def _pull_height(self, h_m: float | None = None, frac: float | None = None) -> float:
         """Height (m above the table) for a tip pulling or pinching the object: ``h_m`` (default
-        ``hook_height_m``), but at most ``pull_height_frac`` of the object's height, so low objects
-        are held below their top, not over it."""
+        ``hook_height_m``), but at most ``frac`` (default ``pull_height_frac``) of the object's height, so
+        low objects are held below their top, not over it."""
         c = self.config
         h = c.hook_height_m if h_m is None else h_m
         return min(h, (c.pull_height_frac if frac is None else frac) * max(self._top_z() - self.table_z, 1e-3))
@@ -619,20 +619,8 @@ class ScriptedDemonstrator:
         e, n = self._axes()
         err = self.yaw - 90.0
         pref = "middle" if abs(err) < c.middle_band_deg else ("index" if err < 0 else "ring")
-        best = None
-        for h in self._hook_heights():
-            for f in (pref,) + tuple(x for x in FINGERS if x != pref):
-                for frac in np.linspace(0.95, 0.25, 8):
-                    contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
-                    hook = contact + n * c.hook_clearance_m
-                    hook[2] = self.table_z + h
-                    q_hook, res = self.ik(f, hook, q_rest)
-                    if res <= c.max_reach_error_m:
-                        if best is None or frac > best[0] + 1e-9:
-                            best = (frac, f, hook, q_hook)
-                        break
-            if best is not None:
-                break
+        best = next((b for h in self._hook_heights()
+                     if (b := self._align_hook(h, q_rest, pref, e, n)) is not None), None)
         if best is None:
             return False
         frac, f, hook, q_hook = best
@@ -649,29 +637,43 @@ class ScriptedDemonstrator:
         end = hook + d / max(np.linalg.norm(d), 1e-9) * (c.fence_pull_m if fence else length)
         hooks = {f: (q_above, q_hook, hook, end)}
         note = ""
-        if fence:
+        if fence or self.soft and near_end_side and c.couple_push_m > 0:
+            # soft: the waiting thumb pushes the near end out while the finger pulls the far end in (a couple that
+            # turns the object about its centre; turned about its near end, the soft bag is swept under the palm)
+            # or holds it (a fence: the object turns about the fence point); only on the near end's side, where the
+            # thumb's +x push turns the object the right way
             push = self._stop.copy()
-            push[0] = max(push[0], c.fence_push_max_x_m)
+            push[0] = max(push[0], c.fence_push_max_x_m) if fence else min(push[0] + c.couple_push_m, c.thumb_max_x_m)
             _, res = self.ik("thumb", push, q_from)
             if res <= c.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
                 hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
-                note = f", holds; the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
-                self._fenced = True
-        elif self.soft and near_end_side and c.couple_push_m > 0:
-            # soft: the waiting thumb pushes the near end out while the finger pulls the far end in, a couple that
-            # turns the object about its centre; turned about its near end, the soft bag is swept under the palm
-            # (only where the thumb's +x push turns the object the right way: on the near end's side)
-            push = self._stop.copy()
-            push[0] = min(push[0] + c.couple_push_m, c.thumb_max_x_m)
-            _, res = self.ik("thumb", push, q_from)
-            if res <= c.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
-                hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
-                note = f", the thumb pushes the near end {1e3 * (push[0] - self._stop[0]):.0f} mm out"
+                note = f", {'holds; ' if fence else ''}the thumb pushes the near end " \
+                       f"{1e3 * (push[0] - self._stop[0]):.0f} mm out"
+                self._fenced = self._fenced or fence
         self._note(t, f"align pull with {f} at yaw {self.yaw:.1f}° (lever {frac:.2f} of the half length){note}")
         self._schedule_pull(t, q_from, q_rest, hooks, False, thumb_stays="thumb" in hooks, full_lead=fence)
         if "thumb" in hooks:
             self._stop = hooks["thumb"][3].copy()  # the thumb waits where its push ended
         return True
+
+    def _align_hook(self, h: float, q_rest: np.ndarray, pref: str, e: np.ndarray,
+                    n: np.ndarray) -> tuple[float, str, np.ndarray, np.ndarray] | None:
+        """The alignment hook at height ``h`` (m above the table) with the longest lever: (lever fraction of the
+        half length, finger, hook point (3,) world m, q at the hook) or None where no finger reaches; ties go
+        to ``pref``; ``e``, ``n``: ``_axes()``."""
+        c = self.config
+        best = None
+        for f in (pref,) + tuple(x for x in FINGERS if x != pref):
+            for frac in np.linspace(0.95, 0.25, 8):
+                contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
+                hook = contact + n * c.hook_clearance_m
+                hook[2] = self.table_z + h
+                q_hook, res = self.ik(f, hook, q_rest)
+                if res <= c.max_reach_error_m:
+                    if best is None or frac > best[0] + 1e-9:
+                        best = (frac, f, hook, q_hook)
+                    break
+        return best
 
     def _axes(self) -> tuple[np.ndarray, np.ndarray]:
         """(e, n): the object's long axis toward its far (+x) end and the outward normal of its far long
