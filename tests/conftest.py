@@ -10,6 +10,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+# Test scheduling under ``pytest -n 2`` (``--dist loadgroup`` in pyproject.toml): the tests marked
+# ``@pytest.mark.xdist_group("realtime")`` run one after another on one worker. That group holds the
+# CAN, xela and real-backend tests (a 333 Hz PD loop and watchdogs timed on the wall clock) and the
+# tests that start two worker processes, so the real-time checks never share the 2 cores with them.
+
 
 def shared_dir() -> Path:
     """../shared next to the checkout (CI lays a copy beside the clone); TWIN_SHARED overrides."""

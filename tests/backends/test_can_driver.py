@@ -20,9 +20,9 @@ from twin.backends.allegro_can import AllegroCAN, HardwareFault
 from _peers import BusRecorder, wait_until
 from twin.backends.emulators import AllegroEmulator
 
+pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests/conftest.py
+
 COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (facts)
-
-
 
 
 @pytest.fixture

@@ -25,8 +25,11 @@ COUNT = 333.3 / 65536 * math.pi / 180
 SERVO_OFF, SERVO_ON = 0x41, 0x40
 PD_PERIOD = 0.003
 SLACK = 0.1  # scheduling slack on a shared 2-core machine
-
-
+# Tests that are not about the watchdog's timing run with a load-tolerant one: on a shared 2-core CI
+# machine a starved process can miss the 83 Hz tactile stream for > 100 ms and trip the default 0.1 s.
+TOLERANT_WATCHDOG_S = 0.5
+# Never beside a test that keeps both cores busy (the "realtime" group, see tests/conftest.py).
+pytestmark = pytest.mark.xdist_group("realtime")
 
 
 class Rig:
@@ -48,7 +51,16 @@ class Rig:
 
 @pytest.fixture
 def rig(hand, real_dir):
+    r = Rig(hand, real_dir, watchdog_s=TOLERANT_WATCHDOG_S)
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def watchdog_rig(hand, real_dir):
+    """A rig with the default 0.1 s watchdog, for the tests that time it."""
     r = Rig(hand, real_dir)
+    assert r.cfg.watchdog_s == 0.1
     yield r
     r.close()
 
@@ -77,11 +89,12 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
         start = obs.joint_pos_rad.copy()
         goal = start.copy()
         goal[[1, 5, 9]] += 0.4
-        times, obs_list = [], []
+        times, obs_list, q_emu = [], [], []
         t0 = time.monotonic()
         for k in range(40):
             h.command(goal)
             obs = h.step()
+            q_emu.append(rig.emu.q_rad)  # where the emulated hand is right after the observation
             times.append(obs.time_s)
             obs_list.append(obs)
         elapsed = time.monotonic() - t0
@@ -94,9 +107,25 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
     np.testing.assert_array_equal(obs.tactile_tokens, hand.token_view(ref).astype(np.float32))
     assert 40 * 0.05 - 0.06 <= elapsed <= 40 * 0.05 + 1.0  # paced by the 20 Hz clock
     assert np.all(np.diff(times) > 0)
-    # the hand followed the rate-limited command (0.1 rad/tick -> reached 0.4 after 4 ticks)
-    assert np.abs(rig.emu.q_rad - goal).max() < 0.03
-    assert np.abs(obs.joint_pos_rad - rig.emu.q_rad).max() < 0.01
+    # the hand follows the rate-limited command (0.1 rad/tick -> 0.4 rad after 4 ticks) and the
+    # observation reports where it is: over the last 20 ticks the mean position is within 0.1 rad of
+    # the goal on any machine (a wrong sign, scale or joint order is off by >= 0.3 rad) ...
+    q_mean = np.mean(q_emu[20:], axis=0)
+    obs_mean = np.mean([o.joint_pos_rad for o in obs_list[20:]], axis=0)
+    assert np.abs(q_mean - goal).max() < 0.1, q_mean - goal
+    assert np.abs(obs_mean - q_mean).max() < 0.05, obs_mean - q_mean
+    # ... and within 0.03 rad (observation within 0.01 rad of the hand) when this process ran the
+    # 3 ms PD loop on time: a starved one holds each torque for tens of ms and the stiff fingers ring,
+    # as the real hand would. Unloaded here the 95th-percentile gap is 8-9 ms (GIL), 11-22 ms when
+    # two other processes keep both cores busy.
+    t_cyc = np.array([c.time_s for c in cycles])
+    gap_p95_s = np.percentile(np.diff(t_cyc[t_cyc >= t0 + 20 * 0.05]), 95)
+    if gap_p95_s <= 4 * PD_PERIOD:
+        assert np.abs(q_mean - goal).max() < 0.03, (gap_p95_s, q_mean - goal)
+        assert np.abs(obs_mean - q_mean).max() < 0.01, (gap_p95_s, obs_mean - q_mean)
+    # every observation is a decoded position set the PD loop used
+    readings = {c.q_rad.tobytes() for c in cycles}
+    assert all(o.joint_pos_rad.tobytes() in readings for o in obs_list)
     # all PD targets within the joint limits
     q_des = np.array([c.q_des_rad for c in cycles])
     assert np.all(q_des >= hand.lower_rad) and np.all(q_des <= hand.upper_rad)
@@ -149,7 +178,8 @@ def test_commands_outside_limits_are_clamped_and_rate_limited(rig, hand):
         assert np.all(rig.emu.q_rad <= hand.upper_rad + 0.01)
 
 
-def test_websocket_server_stops_mid_episode_torque_off_within_100ms(rig, hand):
+def test_websocket_server_stops_mid_episode_torque_off_within_100ms(watchdog_rig, hand):
+    rig = watchdog_rig
     h = rig.hand
     h.reset()
     for _ in range(5):
@@ -189,7 +219,8 @@ def test_malformed_websocket_frames_do_not_stop_the_hand(rig):
         assert st.bad_frames >= 3 and h.fault is None and rig.emu.servo_on
 
 
-def test_stale_websocket_frames_trip_the_watchdog(rig):
+def test_stale_websocket_frames_trip_the_watchdog(watchdog_rig):
+    rig = watchdog_rig
     h = rig.hand
     h.reset()
     h.step()
@@ -201,7 +232,8 @@ def test_stale_websocket_frames_trip_the_watchdog(rig):
     assert_torque_off_after(rig.rec, h.xela.latest().rx_wall_s)
 
 
-def test_vanished_hand_is_a_safe_stop(rig):
+def test_vanished_hand_is_a_safe_stop(watchdog_rig):
+    rig = watchdog_rig
     h = rig.hand
     h.reset()
     h.step()
@@ -240,7 +272,7 @@ def test_sigint_during_step_stops_the_hand(hand, real_dir):
     if threading.current_thread() is not threading.main_thread() or \
             signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         pytest.skip("needs the default SIGINT handler in the main thread")
-    r = Rig(hand, real_dir)
+    r = Rig(hand, real_dir, watchdog_s=TOLERANT_WATCHDOG_S)
     try:
         h = r.hand
         h.reset()
@@ -296,7 +328,7 @@ def test_make_backend_and_the_control_loop_drive_the_emulated_hand(hand, real_di
     from twin.backends import make_backend
     from twin.control.loop import run_episode
 
-    r = Rig(hand, real_dir)
+    r = Rig(hand, real_dir, watchdog_s=TOLERANT_WATCHDOG_S)
     try:
         save_config(r.cfg, tmp_path / "real.toml")
         with make_backend("real", config=tmp_path / "real.toml", spec=hand) as backend:

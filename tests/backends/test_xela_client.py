@@ -11,7 +11,7 @@ from _peers import wait_until
 from twin.backends.xela_ws import XelaClient
 from twin.tactile.xela import parse_frame
 
-
+pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests/conftest.py
 
 
 @pytest.fixture
