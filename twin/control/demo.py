@@ -210,10 +210,9 @@ class _Segment:
     t1: int
     q0: np.ndarray
     q1: np.ndarray
-    lead_rad: float
+    lead_rad: float  # max leader-follower lead per joint (soft_lead_scale already applied)
     tag: str
     squeeze: np.ndarray | None = None  # (16,) extra leader offset added on top (grasp)
-    full_lead: bool = False  # keep lead_rad on a soft object too (else scaled by soft_lead_scale)
 
     def at(self, t: int) -> np.ndarray:
         s = 1.0 if self.t1 <= self.t0 else min(1.0, max(0.0, (t - self.t0) / (self.t1 - self.t0)))
@@ -287,8 +286,7 @@ class ScriptedDemonstrator:
             self._plan(t, q, obs)
         seg = self._current(t)
         target = seg.at(t)
-        lead = seg.lead_rad * (self.config.soft_lead_scale if self.soft and not seg.full_lead else 1.0)
-        cmd = q + np.clip(target - q, -lead, lead)
+        cmd = q + np.clip(target - q, -seg.lead_rad, seg.lead_rad)
         if seg.squeeze is not None:
             ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
             cmd = target + ramp * seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
@@ -408,9 +406,12 @@ class ScriptedDemonstrator:
 
     def _add(self, t0: int, dur: int, q0: np.ndarray, q1: np.ndarray, tag: str, lead: float | None = None,
              squeeze: np.ndarray | None = None, full_lead: bool = False) -> int:
+        """Append a segment ``q0 -> q1`` over ``dur`` ticks from ``t0``; returns its end tick. ``lead`` (default
+        ``lead_rad``) is scaled by ``soft_lead_scale`` on a soft object unless ``full_lead`` (a stiff fence)."""
+        c = self.config
         dur = max(1, int(dur))
-        self.segments.append(_Segment(t0, t0 + dur, np.array(q0, float), np.array(q1, float),
-                                      self.config.lead_rad if lead is None else lead, tag, squeeze, full_lead))
+        lead = (c.lead_rad if lead is None else lead) * (c.soft_lead_scale if self.soft and not full_lead else 1.0)
+        self.segments.append(_Segment(t0, t0 + dur, np.array(q0, float), np.array(q1, float), lead, tag, squeeze))
         return t0 + dur
 
     def _ticks(self, n: int) -> int:
