@@ -166,6 +166,26 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
 
 
 @pytest.mark.slow
+def test_a_short_object_is_squeezed_level():
+    # sponge seed 4 (4 cm tall): with the long objects' finger lift in the squeeze the tips ride up its far face
+    # over the top (~5 cm up) and tilt it up over the thumb; it slipped 4.8 cm when the table left. Squeezed
+    # level, the tips stay on the far face (~3 cm) and it is held
+    from twin.control.demo import FINGERS
+    from twin.control.evaluate import evaluate_sim_grasp
+
+    tip_z, ok = {}, {}
+    for lift in (0.0, 0.01):
+        with _demo_episode("sponge", None, 4, 630, short_finger_lift_m=lift) as (b, ctrl, ep):
+            q = np.asarray(b.observe().joint_pos_rad)
+            tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in FINGERS) - ctrl.table_z
+            b.command(ep.trial.leader_rad[-1])  # as run_sim_trial: the last command stays while the table leaves
+            ok[lift] = evaluate_sim_grasp(b, long_object=False)["success"]
+    assert DemoConfig().short_finger_lift_m == 0.0
+    assert tip_z[0.0] < 0.04 < 0.045 < tip_z[0.01], tip_z
+    assert ok == {0.0: True, 0.01: False}, ok
+
+
+@pytest.mark.slow
 def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
     # bag at 45°, seed 3: aligned only at the deadline, with the thumb 3+ cm off the bag's centre line. Moving it
     # to the centre line then put the pinch off to tick 605, its squeeze still ramping in when the trial ended

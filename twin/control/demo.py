@@ -33,7 +33,9 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
 4. ``grasp``  - a pinch: the fingers stay hooked behind the far face, the thumb behind the near
    face, and both get a leader overshoot past the faces (the PD law turns it into squeeze force),
    held to the end of the trial. On a long object the finger squeezes are scaled so that their
-   pull acts on the thumb's line (an off-centre pinch is a couple that turns the object).
+   pull acts on the thumb's line (an off-centre pinch is a couple that turns the object), and they
+   also lift (its overhang would sag); a short object is squeezed level (with the lift the tips ride
+   up over its top and tilt it up over the thumb).
 
 The thumb hangs below the palm: swung in high, its distal link passes ~3 cm below its tip, over
 the top of a tall object. So behind a near end, for tall objects and when it moves to the centre
@@ -160,7 +162,10 @@ class DemoConfig:
     thumb_clear_m: float = 0.03          # the thumb tip passes at least this far above the object's top
     thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
-    finger_lift_m: float = 0.01          # ... and up
+    finger_lift_m: float = 0.01          # ... and up (a long object; its overhang would sag)
+    short_finger_lift_m: float = 0.0     # ... a short object: level. With the lift the tips rode up over the 4 cm
+                                         # sponge's top and tilted it up over the thumb (at its reach limit): 17/20
+                                         # held on seeds 0-19, level 20/20 (see #6 notes)
     off_centre_squeeze_m: float = 0.04   # ... for a soft long object pinched off its centre: the thumb's line more than
     off_centre_m: float = 0.025          # this far (y) from the object's centre; its overhang sags and levers it out
                                          # (3 cm let the aligned bag at 135° slip out when the table left)
@@ -200,6 +205,8 @@ class DemoConfig:
             raise ValueError("high_hook_m must be > 0 (or None) and high_hook_frac in (0, 1]")
         if self.off_centre_squeeze_m < 0 or self.off_centre_m < 0:
             raise ValueError("off_centre_squeeze_m and off_centre_m must be >= 0")
+        if self.finger_lift_m < 0 or self.short_finger_lift_m < 0:
+            raise ValueError("finger_lift_m and short_finger_lift_m must be >= 0")
 
 
 @dataclass
@@ -927,9 +934,10 @@ class ScriptedDemonstrator:
         w = self._squeeze_weights(q)
         off = abs(float(self.obj_pose[1]) - float(self._stop[1])) if self._stop is not None else 0.0
         squeeze_m = c.off_centre_squeeze_m if self.soft and self.long and off > c.off_centre_m else c.finger_squeeze_m
-        for f in FINGERS:  # overshoot of each hooked tip toward the palm and up
+        lift_m = c.finger_lift_m if self.long else c.short_finger_lift_m
+        for f in FINGERS:  # overshoot of each hooked tip toward the palm (and up, on a long object)
             tip = self.tip_world(q, f)
-            qf, _ = self.ik(f, tip + w[f] * np.array([-squeeze_m, 0.0, c.finger_lift_m]), q)
+            qf, _ = self.ik(f, tip + w[f] * np.array([-squeeze_m, 0.0, lift_m]), q)
             idx = list(FINGER_JOINTS[f])
             sq[idx] = qf[idx] - q[idx]
         if self._stop is not None:
