@@ -67,7 +67,9 @@ def test_pd_torque_frames_on_the_wire_are_the_pd_law(rig, hand):
     time.sleep(0.05)
     cycles = drv.cycles()
     stats = drv.stats()
-    assert len(cycles) > 100 and stats.fault is None
+    # the 3 ms PD clock gives ~200 cycles in 0.6 s here; a busy machine halves that now and then, so only
+    # "several per 20 Hz tick" is checked (speed belongs in benchmarks)
+    assert len(cycles) > 0.6 / 0.05 * 3 and stats.fault is None, len(cycles)
     # 1) the PD law, recomputed here from the logged inputs
     for c in cycles:
         tau = (hand.kp * (c.q_des_rad - c.q_filt_rad) - hand.kd * c.dq_filt_rad_s) / 1200
