@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from twin.config import load_config, save_config
-from twin.control.demo import DemoConfig, ScriptedDemonstrator, object_yaw_deg
+from twin.control.demo import FINGERS, DemoConfig, ScriptedDemonstrator, object_yaw_deg
 from twin.control.evaluate import axis_error_deg, object_palm_distance_m
-from twin.control.tasks import run_sim_trial
+from twin.control.tasks import evaluate_sim_trial, run_sim_trial
 
 
 def test_config_round_trip_and_validation(tmp_path):
@@ -170,16 +170,12 @@ def test_a_short_object_is_squeezed_level():
     # sponge seed 4 (4 cm tall): with the long objects' finger lift in the squeeze the tips ride up its far face
     # over the top (~5 cm up) and tilt it up over the thumb; it slipped 4.8 cm when the table left. Squeezed
     # level, the tips stay on the far face (~3 cm) and it is held
-    from twin.control.demo import FINGERS
-    from twin.control.evaluate import evaluate_sim_grasp
-
     tip_z, ok = {}, {}
     for lift in (0.0, 0.01):
         with _demo_episode("sponge", None, 4, 630, short_finger_lift_m=lift) as (b, ctrl, ep):
             q = np.asarray(b.observe().joint_pos_rad)
             tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in FINGERS) - ctrl.table_z
-            b.command(ep.trial.leader_rad[-1])  # as run_sim_trial: the last command stays while the table leaves
-            ok[lift] = evaluate_sim_grasp(b, long_object=False)["success"]
+            ok[lift] = evaluate_sim_trial(b, ep.trial, "sponge")["success"]
     assert DemoConfig().short_finger_lift_m == 0.0
     assert tip_z[0.0] < 0.04 < 0.045 < tip_z[0.01], tip_z
     assert ok == {0.0: True, 0.01: False}, ok

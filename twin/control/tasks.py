@@ -72,8 +72,6 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
     ``checkpoint``, ``trial``, ``closed_loop_ratio``."""
     from twin.backends.sim import SimBackend, SimBackendConfig
     from twin.config import config_from_dict
-    from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
-    from twin.sim.objects import load_object_spec
 
     options = dict(options or {})
     cfg = config_from_dict(SimBackendConfig, options.get("backend", {}), "backend options")
@@ -91,10 +89,18 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
         result = run_episode(backend, ctrl, ticks, seed=seed, scene=scene, progress=progress, on_tick=on_tick)
         trial = result.trial
         if evaluate:
-            spec = load_object_spec(object_name)
-            backend.command(trial.leader_rad[-1])
-            trial.meta.success = evaluate_sim_grasp(backend, SuccessCriteria(), long_object=spec.long)
+            trial.meta.success = evaluate_sim_trial(backend, trial, object_name)
     return trial
+
+
+def evaluate_sim_trial(backend: Any, trial: Any, object_name: str) -> dict[str, Any]:
+    """The paper's success check on a sim episode just run on ``backend`` (still open): the trial's last
+    leader command stays applied while the table moves away (``evaluate_sim_grasp``)."""
+    from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
+    from twin.sim.objects import load_object_spec
+
+    backend.command(trial.leader_rad[-1])
+    return evaluate_sim_grasp(backend, SuccessCriteria(), long_object=load_object_spec(object_name).long)
 
 
 def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
