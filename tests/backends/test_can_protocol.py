@@ -108,3 +108,90 @@ def test_joint_filter_matches_sdk_recurrence():
         qf, q_prev = qf_new, q
         assert out.q_filt_rad[0] == pytest.approx(qf) and out.dq_filt_rad_s[0] == pytest.approx(dqf)
     assert qf == pytest.approx(0.99, abs=1e-6)  # the SDK filter's DC gain
+
+
+# ----------------------------------------------------------------------------- one clear error per bad frame
+def _pwm(*v: int) -> bytes:
+    return struct.pack("<4h", *v)
+
+
+# (id, decode_frame kwargs, error class, message)
+BAD_CAN = [
+    ("position DLC 0", dict(arbitration_id=0x20 << 2, data=b""), ac.MalformedFrameError,
+     r"CAN position frame \(msg id 0x20\): field 'DLC' is 0, expected 8"),
+    ("position DLC 7", dict(arbitration_id=(0x23 << 2) | 1, data=b"\0" * 7), ac.MalformedFrameError,
+     r"msg id 0x23\): field 'DLC' is 7, expected 8"),
+    ("torque DLC 4", dict(arbitration_id=0x60 << 2, data=b"\0" * 4), ac.MalformedFrameError,
+     r"CAN torque frame \(msg id 0x60\): field 'DLC' is 4"),
+    ("servo off DLC 2", dict(arbitration_id=0x41 << 2, data=b"\0\0"), ac.MalformedFrameError,
+     r"CAN servo frame \(msg id 0x41\): field 'DLC' is 2, expected 0"),
+    ("periodic read DLC 8", dict(arbitration_id=0x81 << 2, data=b"\3" * 8), ac.MalformedFrameError,
+     r"periodic-read frame \(msg id 0x81\): field 'DLC' is 8, expected 6"),
+    ("9 data bytes", dict(arbitration_id=0x20 << 2, data=b"\0" * 9), ac.MalformedFrameError,
+     r"CAN id 0x80 \(msg id 0x20\): field 'DLC' is 9, a classic CAN frame carries at most 8"),
+    ("64 data bytes (FD size)", dict(arbitration_id=0x88 << 2, data=b"\0" * 64), ac.MalformedFrameError,
+     r"field 'DLC' is 64"),
+    ("torque PWM +1201", dict(arbitration_id=0x62 << 2, data=_pwm(0, 0, 1201, 0)), ac.MalformedFrameError,
+     r"CAN torque frame \(msg id 0x62, ring\): field 'pwm\[2\]' = 1201 outside \+-1200"),
+    ("torque PWM -32768", dict(arbitration_id=0x63 << 2, data=_pwm(-32768, 0, 0, 0)), ac.MalformedFrameError,
+     r"msg id 0x63, thumb\): field 'pwm\[0\]' = -32768 outside"),
+    ("remote frame with data", dict(arbitration_id=0x80 << 2, data=b"\1", is_remote=True), ac.MalformedFrameError,
+     r"CAN remote frame id 0x200 \(msg id 0x80\): field 'data' has 1 bytes, a remote frame carries none"),
+    ("data not bytes", dict(arbitration_id=0x20 << 2, data=8), ac.MalformedFrameError,
+     r"CAN id 0x80: field 'data' must be bytes, got int"),
+    ("data a string", dict(arbitration_id=0x20 << 2, data="\0" * 8), ac.MalformedFrameError,
+     r"field 'data' must be bytes, got str"),
+    ("unknown msg id", dict(arbitration_id=0x1F0 << 2, data=b""), ac.UnknownFrameError,
+     r"CAN id 0x7c0 \(msg id 0x1f0\) is not an Allegro v4 message"),
+    ("unknown id 0x7FF", dict(arbitration_id=0x7FF, data=b"\0" * 8), ac.UnknownFrameError,
+     r"CAN id 0x7ff \(msg id 0x1ff\) is not an Allegro v4 message"),
+    ("uSPa46 taxel frame on the bus", dict(arbitration_id=0x351, data=b"\0" * 8), ac.UnknownFrameError,
+     r"CAN id 0x351 \(msg id 0xd4\) is not an Allegro v4 message"),
+    ("id above 11 bits", dict(arbitration_id=0x800, data=b""), ac.UnknownFrameError,
+     r"CAN id 0x800: not an 11-bit standard id"),
+    ("negative id", dict(arbitration_id=-1, data=b""), ac.UnknownFrameError, r"CAN id -0x1: not an 11-bit"),
+    ("extended id", dict(arbitration_id=0x80, data=b"\0" * 8, is_extended=True), ac.UnknownFrameError,
+     r"extended ids are not used"),
+    ("float id", dict(arbitration_id=128.0, data=b""), ac.UnknownFrameError,
+     r"CAN id 128\.0: field 'arbitration_id' is not an integer"),
+    ("bool id", dict(arbitration_id=True, data=b""), ac.UnknownFrameError, r"field 'arbitration_id' is not an integer"),
+    ("remote unknown", dict(arbitration_id=0x60 << 2, is_remote=True), ac.UnknownFrameError,
+     r"CAN remote frame id 0x180 \(msg id 0x60\) is not an Allegro request"),
+]
+
+
+@pytest.mark.parametrize("case", BAD_CAN, ids=[c[0] for c in BAD_CAN])
+def test_each_bad_can_frame_gives_one_protocol_error(case):
+    _, kw, exc, want = case
+    with pytest.raises(exc, match=want) as ei:
+        ac.decode_frame(**kw)
+    assert isinstance(ei.value, ac.CanProtocolError) and isinstance(ei.value, ValueError)
+
+
+def test_edge_values_decode():
+    """The range ends are valid: PWM +-1200, every int16 position, a DLC-0 remote info request."""
+    rec = ac.decode_frame(0x61 << 2, _pwm(1200, -1200, 0, 1))
+    assert rec == ac.TorqueCommand(1, (1200, -1200, 0, 1), 0)
+    pos = ac.decode_frame((0x20 << 2) | 3, _pwm(-32768, 32767, 0, -1))
+    assert pos.counts == (-32768, 32767, 0, -1) and pos.device_id == 3
+    assert abs(pos.q_rad).max() < 3.0
+    assert ac.decode_frame(0x80 << 2, b"", is_remote=True) == ac.OtherFrame(0x80, b"", 0, True)
+
+
+@pytest.mark.parametrize("kw, exc, want", [
+    (dict(arbitration_id=0x80, data=b"\0" * 8, is_fd=True), ac.UnknownFrameError, r"field 'is_fd': CAN FD"),
+    (dict(arbitration_id=0x80, data=b"\0" * 6, dlc=6), ac.MalformedFrameError, r"field 'DLC' is 6, expected 8"),
+    (dict(arbitration_id=0x80, data=b"\0" * 8, is_extended_id=True), ac.UnknownFrameError, r"extended ids"),
+    (dict(arbitration_id=0x188, data=_pwm(5000, 0, 0, 0)), ac.MalformedFrameError, r"field 'pwm\[0\]' = 5000"),
+])
+def test_decode_message_of_real_can_messages(kw, exc, want):
+    import can
+
+    msg = can.Message(is_extended_id=kw.pop("is_extended_id", False), **kw)
+    with pytest.raises(exc, match=want):
+        ac.decode_message(msg)
+
+
+def test_decode_message_refuses_what_is_not_a_message():
+    with pytest.raises(ac.MalformedFrameError, match=r"not a CAN message \(bytes\)"):
+        ac.decode_message(b"\x00" * 8)

@@ -267,3 +267,98 @@ def test_cli_import(tmp_path, frame, capsys):
     assert json.loads(json.dumps(t.meta.extra))["leader_is_follower"] is True
     assert main(["import", "--rosbag", str(tmp_path / "absent.bag"), "--out", str(out)]) == 2
     assert "absent.bag" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- one clear error per bad bag
+def _ros1_bag(path: Path, msgs: list[tuple[int, str, str, object]]) -> Path:
+    """A ROS1 bag of exactly these (t_ns, topic, msgtype, message) records."""
+    from rosbags.rosbag1 import Writer
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    register_xela_types(ts)
+    conns = {}
+    with Writer(path) as w:
+        for t, topic, typ, msg in sorted(msgs, key=lambda m: m[0]):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, typ, typestore=ts)
+            w.write(conns[topic], t, ts.serialize_ros1(msg, typ))
+    return path
+
+
+def _parts(frame: np.ndarray, n: int = 40, *, js=True, tac=True, q=None, js_topic="/allegroHand_0/joint_states",
+           tac_topic="/xServTopic", tac_sizes=(368,), t_tac_ns=0):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    register_xela_types(ts)
+    out = []
+    for k in range(n):
+        t = BASE_NS + k * 10_000_000
+        if js:
+            qq = np.zeros(16) if q is None else q
+            out.append((t, js_topic, JS, _joint_msg(ts, True, t, qq, np.arange(16), np.zeros(16))))
+        if tac:
+            out.append((t + 3_000_000 + t_tac_ns, tac_topic, "xela_server_ros/msg/SensStream",
+                        _sens_msg(ts, "xela_server_ros", frame[: sum(tac_sizes)], list(tac_sizes),
+                                  list(range(len(tac_sizes))))))
+    return out
+
+
+def _string_msgs(topic: str, n: int = 5):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    S = ts.types["std_msgs/msg/String"]
+    return [(BASE_NS + k * 10_000_000, topic, "std_msgs/msg/String", S(data="x")) for k in range(n)]
+
+
+BAD_BAGS = [
+    ("no joint_states", lambda f: _parts(f, js=False), {},
+     r"no follower joint_states topic \(allegroHand\[_N\]/joint_states, type sensor_msgs/msg/JointState\) in the bag; "
+     r"topics: /xServTopic \[xela_server_ros/msg/SensStream\]; name it with --joint-topic"),
+    ("no tactile", lambda f: _parts(f, tac=False), {}, r"no tactile topic .*--tactile-topic"),
+    ("joint_states of the wrong type", lambda f: _parts(f, js=False) + _string_msgs("/allegroHand_0/joint_states"), {},
+     r"topic '/allegroHand_0/joint_states' \(follower joint_states\) has message type std_msgs/msg/String, "
+     r"expected sensor_msgs/msg/JointState"),
+    ("xServTopic of the wrong type", lambda f: _parts(f, tac=False) + _string_msgs("/xServTopic"), {},
+     r"topic '/xServTopic' \(tactile\) has message type std_msgs/msg/String, expected SensStream"),
+    ("joint_cmd of the wrong type", lambda f: _parts(f) + _string_msgs("/allegroHand_0/joint_cmd"), {},
+     r"topic '/allegroHand_0/joint_cmd' \(leader joint_cmd\) has message type std_msgs/msg/String"),
+    ("given tactile topic missing", lambda f: _parts(f), {"tactile_topic": "/x_taxel_ah"},
+     r"topic '/x_taxel_ah' \(tactile, --tactile-topic\) is not in the bag"),
+    ("two joint_states topics", lambda f: _parts(f) + _parts(f, tac=False, js_topic="/allegroHand_1/joint_states"), {},
+     r"several candidate follower joint_states topics .*choose one with --joint-topic"),
+    ("non-finite position", lambda f: _parts(f, q=np.full(16, np.nan)), {},
+     r"topic '/allegroHand_0/joint_states' message \d+: field 'position': non-finite value"),
+    ("367 taxels over two sensors", lambda f: _parts(f, tac_sizes=(300, 67)), {},
+     r"topic '/xServTopic' message \d+: field 'sensors\[\]\.taxels' has 367 taxels in total "
+     r"\(sensor_pos 1: 300, sensor_pos 2: 67\), expected 368"),
+    ("no sensors in the tactile message", lambda f: _parts(f, tac_sizes=()), {},
+     r"topic '/xServTopic' message \d+: field 'sensors' is empty, expected sensors with 368 taxels"),
+    ("no overlap in time", lambda f: _parts(f, tac=False) + _parts(f, js=False, t_tac_ns=10**9), {},
+     r"never all have data at the same time"),
+]
+
+
+@pytest.mark.parametrize("case", BAD_BAGS, ids=[c[0] for c in BAD_BAGS])
+def test_each_bad_bag_gives_one_import_error(tmp_path, frame, case):
+    _, build, cfg, want = case
+    bag = _ros1_bag(tmp_path / "bad.bag", build(frame))
+    with pytest.raises(RosbagImportError, match=want) as ei:
+        convert_rosbag(bag, RosbagImportConfig(**cfg))
+    assert str(ei.value).startswith(f"{bag}: ")
+
+
+def test_a_good_minimal_bag_converts(tmp_path, frame):
+    """The control for the table above: the same builder without a defect imports."""
+    trial = convert_rosbag(_ros1_bag(tmp_path / "ok.bag", _parts(frame)))
+    assert trial.n_ticks == 8 and trial.meta.extra["leader_is_follower"] is True
+    np.testing.assert_array_equal(trial.tactile_counts[0], frame)
+
+
+@pytest.mark.parametrize("name, data, want", [
+    ("garbage.bag", b"not a bag at all", r"garbage\.bag: cannot open the bag"),
+    ("empty.bag", b"", r"empty\.bag: cannot open the bag"),
+    ("trial.h5", b"\x89HDF", r"trial\.h5: not a ROS bag"),
+])
+def test_not_a_bag(tmp_path, name, data, want):
+    p = tmp_path / name
+    p.write_bytes(data)
+    with pytest.raises(RosbagImportError, match=want):
+        convert_rosbag(p)

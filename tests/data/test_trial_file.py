@@ -190,3 +190,122 @@ def test_seal_records_size(written: Path):
     head = written.read_bytes()[:USERBLOCK]
     seal = json.loads(head.split(b" ", 1)[1].split(b"\n")[0])
     assert seal["size"] == written.stat().st_size
+
+
+# ----------------------------------------------------------------------------- metadata checksum
+def _flip_at(path: Path, out: Path, needle: bytes, k: int = 2, nth: int = 0) -> Path:
+    raw = bytearray(path.read_bytes())
+    hits = [i for i in range(len(raw)) if raw.startswith(needle, i)]
+    assert len(hits) > nth, f"{needle!r} not in the file"
+    raw[hits[nth] + k] ^= 0x01  # e.g. 'corrugated_box' -> 'cosrugated_box': still valid text
+    out.write_bytes(bytes(raw))
+    return out
+
+
+@pytest.mark.parametrize("needle", [b"corrugated_box", b"uskin_4mm", b'"synthetic"'])
+def test_flipped_attribute_byte_is_caught_without_verify(written: Path, tmp_path: Path, needle: bytes):
+    bad = _flip_at(written, tmp_path / "meta.h5", needle)
+    with pytest.raises(TrialError, match=r"meta\.h5: file is corrupt: CRC32 .*field 'seal\.crc32'"):
+        read_trial(bad)
+    for fn in (read_trial, read_info, read_meta):
+        with pytest.raises(TrialError, match=r"meta\.h5: attributes are corrupt: CRC32 \w+ of the root attributes "
+                                             r"does not match attribute 'attrs_crc32' .*field 'attrs_crc32'"):
+            fn(bad, verify=False)
+
+
+def test_flipped_contacts_attribute_is_caught_without_verify(written: Path, tmp_path: Path):
+    bad = _flip_at(written, tmp_path / "links.h5", b"link_3.0_tip", k=5)
+    with pytest.raises(TrialError, match=r"links\.h5: attributes are corrupt: .*field 'sim/contacts\.attrs_crc32'"):
+        read_trial(bad, verify=False)
+    assert read_info(bad, verify=False).meta.object == "corrugated_box"  # read_info does not read sim/contacts
+
+
+def test_the_seal_keeps_a_copy_of_the_attribute_checksum(written: Path, tmp_path: Path):
+    # the checksum attribute's name flipped: it is gone, but the seal's copy still guards the metadata
+    nameless = _flip_at(written, tmp_path / "n.h5", b"attrs_crc32", k=0, nth=1)
+    with h5py.File(nameless, "r") as f:
+        assert "attrs_crc32" not in f.attrs and f.attrs["object"] == "corrugated_box"
+    with pytest.raises(TrialError, match=r"n\.h5: attributes are corrupt: .* does not match the seal"):
+        read_meta(nameless, verify=False)
+
+
+def test_files_without_the_attribute_checksum_still_load(written: Path, tmp_path: Path):
+    """Backwards compatibility: sealed files from before the attribute checksum (seal without it, no
+    attribute) and unsealed ones read as before."""
+    old = tmp_path / "old.h5"
+    old.write_bytes(written.read_bytes())
+    with h5py.File(old, "r+") as f:
+        del f.attrs["attrs_crc32"]
+        del f["sim/contacts"].attrs["attrs_crc32"]
+    from twin.data.trial import SEAL_MAGIC
+    import zlib
+
+    raw = bytearray(old.read_bytes())
+    seal = SEAL_MAGIC + json.dumps({"size": len(raw), "crc32": zlib.crc32(raw[USERBLOCK:])}).encode() + b"\n"
+    raw[:USERBLOCK] = seal.ljust(USERBLOCK, b"\0")
+    old.write_bytes(bytes(raw))
+    for verify in (True, False):
+        t = read_trial(old, verify=verify)
+        assert t.meta.object == "corrugated_box" and t.sim.contacts.link_names == ("link_3.0_tip",)
+    assert read_trial(_raw_file(tmp_path / "unsealed.h5"), verify=False).n_ticks == 5
+
+
+# ----------------------------------------------------------------------------- one TrialError per damage
+def _bytes_case(data: bytes):
+    def make(written: Path, p: Path) -> Path:
+        p.write_bytes(data)
+        return p
+    return make
+
+
+def _edited(fn):
+    def make(written: Path, p: Path) -> Path:
+        p.write_bytes(fn(written.read_bytes()))
+        return p
+    return make
+
+
+DAMAGE = [
+    ("empty", _bytes_case(b""), r"file is empty \(0 bytes; field 'superblock' missing"),
+    ("one byte", _bytes_case(b"\x89"), r"not an HDF5 file: bad signature \(field 'superblock'.*1 bytes\)"),
+    ("signature prefix", _bytes_case(b"\x89HDF\r\n\x1a"), r"not an HDF5 file: bad signature"),
+    ("zeros", _bytes_case(bytes(4096)), r"not an HDF5 file: bad signature \(field 'superblock': no HDF5 signature "
+                                        r"at byte 0 or 512"),
+    ("text", _bytes_case(b"hello"), r"not an HDF5 file: bad signature"),
+    ("seal only", _edited(lambda raw: raw[:USERBLOCK]), r"file is truncated: 512 bytes, the seal says \d+ "
+                                                         r"\(field 'seal\.size'\)"),
+    ("trailing bytes", _edited(lambda raw: raw + b"\0" * 10), r"file has trailing bytes: \d+ bytes, the seal says "
+                                                               r"\d+ \(field 'seal\.size'\)"),
+    ("seal JSON", _edited(lambda raw: raw[:20] + b"\x01" + raw[21:]), r"field 'seal' \(user block\) is corrupt"),
+    ("superblock", _edited(lambda raw: raw[:USERBLOCK] + b"\0" * 8 + raw[USERBLOCK + 8:]),
+     r"not an HDF5 file: bad signature \(field 'superblock': no HDF5 signature at byte 0 or 512, 1024"),
+]
+
+
+@pytest.mark.parametrize("case", DAMAGE, ids=[c[0] for c in DAMAGE])
+def test_each_damage_gives_one_trial_error_naming_file_and_field(written: Path, tmp_path: Path, case):
+    _, make, want = case
+    p = make(written, tmp_path / "dmg.h5")
+    for fn in (read_trial, read_info):
+        with pytest.raises(TrialError, match=want) as ei:
+            fn(p)
+        msg = str(ei.value)
+        assert msg.startswith(f"{p}: ") and ("field '" in msg or "attribute '" in msg), msg
+
+
+@pytest.mark.parametrize("case", [c for c in DAMAGE if c[0] != "trailing bytes"],
+                         ids=lambda c: c[0])
+def test_the_same_damage_without_verify(written: Path, tmp_path: Path, case):
+    """verify=False reads only the user block and headers, and names the same problem."""
+    _, make, want = case
+    p = make(written, tmp_path / "dmg.h5")
+    with pytest.raises(TrialError, match=want) as ei:
+        read_trial(p, verify=False)
+    assert str(ei.value).startswith(f"{p}: ")
+
+
+def test_missing_file_names_the_path_field(tmp_path: Path):
+    with pytest.raises(TrialError, match=r"nope\.h5: no such trial file \(field 'path'"):
+        read_info(tmp_path / "nope.h5")
+    with pytest.raises(TrialError, match=r"no such trial file \(field 'path'"):
+        read_trial(tmp_path)  # a directory

@@ -234,23 +234,40 @@ def encode_position(finger: int, q_rad: np.ndarray, device_id: int = 0) -> CanFr
     return CanFrame(wire_id(ID_POSITION + f, device_id), struct.pack("<4h", *(int(v) for v in c)))
 
 
+MAX_DLC = 8  # classic CAN (ISO 11898-1): at most 8 data bytes; the Allegro does not use CAN FD
+
+
 def _need_len(msg_id: int, data: bytes, n: int, what: str) -> None:
     if len(data) != n:
-        raise MalformedFrameError(f"CAN {what} frame (msg id {msg_id:#04x}): DLC {len(data)}, expected {n}")
+        raise MalformedFrameError(f"CAN {what} frame (msg id {msg_id:#04x}): field 'DLC' is {len(data)}, expected {n}")
 
 
 def decode_frame(arbitration_id: int, data: bytes | bytearray = b"", *, is_remote: bool = False,
                  is_extended: bool = False) -> Decoded:
     """Decode one frame into a named record.
 
-    Raises UnknownFrameError for ids outside the protocol (or extended ids) and
-    MalformedFrameError for a known id with the wrong DLC.
+    Raises only CanProtocolError subclasses, naming the id and the field: UnknownFrameError for
+    ids outside the protocol (or extended / non-integer ids), MalformedFrameError for a known id
+    with the wrong DLC, more than 8 data bytes, a remote frame carrying data, or a torque frame
+    whose PWM lies outside +-1200 (the v4 global PWM limit). Every int16 position is accepted
+    (+-2.9 rad, beyond every joint limit: range checks against the hand belong to the driver).
     """
+    if isinstance(arbitration_id, bool) or not isinstance(arbitration_id, (int, np.integer)):
+        raise UnknownFrameError(f"CAN id {arbitration_id!r}: field 'arbitration_id' is not an integer")
+    arbitration_id = int(arbitration_id)
     if is_extended:
         raise UnknownFrameError(f"CAN id {arbitration_id:#x}: extended ids are not used by the Allegro")
-    msg_id, dev = split_wire_id(int(arbitration_id))
+    msg_id, dev = split_wire_id(arbitration_id)
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MalformedFrameError(f"CAN id {arbitration_id:#x}: field 'data' must be bytes, got {type(data).__name__}")
     data = bytes(data)
+    if len(data) > MAX_DLC:
+        raise MalformedFrameError(f"CAN id {arbitration_id:#x} (msg id {msg_id:#04x}): field 'DLC' is {len(data)}, "
+                                  f"a classic CAN frame carries at most {MAX_DLC} bytes")
     if is_remote:
+        if data:
+            raise MalformedFrameError(f"CAN remote frame id {arbitration_id:#x} (msg id {msg_id:#04x}): field 'data' "
+                                      f"has {len(data)} bytes, a remote frame carries none")
         if msg_id in _KNOWN_OTHER or ID_POSITION <= msg_id < ID_POSITION + 4:
             return OtherFrame(msg_id, data, dev, True)
         raise UnknownFrameError(f"CAN remote frame id {arbitration_id:#x} (msg id {msg_id:#04x}) is not an Allegro request")
@@ -262,7 +279,12 @@ def decode_frame(arbitration_id: int, data: bytes | bytearray = b"", *, is_remot
         return PeriodicRead(*struct.unpack("<HHH", data), device_id=dev)
     if ID_TORQUE <= msg_id < ID_TORQUE + N_FINGERS:
         _need_len(msg_id, data, 8, "torque")
-        return TorqueCommand(msg_id - ID_TORQUE, struct.unpack("<4h", data), dev)
+        pwm = struct.unpack("<4h", data)
+        for j, v in enumerate(pwm):
+            if abs(v) > PWM_LIMIT:
+                raise MalformedFrameError(f"CAN torque frame (msg id {msg_id:#04x}, {FINGER_NAMES[msg_id - ID_TORQUE]}): "
+                                          f"field 'pwm[{j}]' = {v} outside +-{PWM_LIMIT}")
+        return TorqueCommand(msg_id - ID_TORQUE, pwm, dev)
     if ID_POSITION <= msg_id < ID_POSITION + N_FINGERS:
         _need_len(msg_id, data, 8, "position")
         return FingerPosition(msg_id - ID_POSITION, struct.unpack("<4h", data), dev)
@@ -272,9 +294,23 @@ def decode_frame(arbitration_id: int, data: bytes | bytearray = b"", *, is_remot
 
 
 def decode_message(msg) -> Decoded:
-    """:func:`decode_frame` for a ``can.Message``."""
-    return decode_frame(msg.arbitration_id, bytes(msg.data[:msg.dlc]) if not msg.is_remote_frame else b"",
-                        is_remote=bool(msg.is_remote_frame), is_extended=bool(msg.is_extended_id))
+    """:func:`decode_frame` for a ``can.Message`` (CAN FD frames are UnknownFrameError)."""
+    try:
+        arb, data, dlc = msg.arbitration_id, msg.data, msg.dlc
+        remote, extended = bool(msg.is_remote_frame), bool(msg.is_extended_id)
+    except AttributeError as exc:
+        raise MalformedFrameError(f"not a CAN message ({type(msg).__name__}): {exc}") from None
+    if getattr(msg, "is_fd", False):
+        raise UnknownFrameError(f"CAN id {arb!r}: field 'is_fd': CAN FD frames are not used by the Allegro")
+    if remote:
+        return decode_frame(arb, b"", is_remote=True, is_extended=extended)
+    if data is None:
+        data = b""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MalformedFrameError(f"CAN id {arb!r}: field 'data' must be bytes, got {type(data).__name__}")
+    if isinstance(dlc, bool) or not isinstance(dlc, int) or not 0 <= dlc <= len(data):
+        raise MalformedFrameError(f"CAN id {arb!r}: field 'dlc' = {dlc!r} does not fit {len(data)} data bytes")
+    return decode_frame(arb, bytes(data[:dlc]), is_remote=False, is_extended=extended)
 
 
 def pd_torque(q_des_rad: np.ndarray, q_filt_rad: np.ndarray, dq_filt_rad_s: np.ndarray, kp: np.ndarray,

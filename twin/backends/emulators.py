@@ -314,15 +314,21 @@ class XelaServerEmulator:
     ``counts``: None -> the frame file(s) ``frame_paths`` (default: the real capture, or a synthetic
     rest frame when shared/ is absent); a (368, 3) array -> that frame; (T, 368, 3) -> cycled.
     ``noise_counts`` adds Gaussian noise (std, counts) from ``np.random.default_rng(seed)``.
+    ``model`` is the sensor model it reports: None -> that of the first frame file (the left capture
+    reports ``XR23AHLCPP``), else ``XR23AHRCPP``.
     """
 
     def __init__(self, counts: np.ndarray | None = None, *, frame_paths: list[Path] | None = None,
                  host: str = "127.0.0.1", port: int = 0, rate_hz: float = 83.0, noise_counts: float = 0.0,
-                 seed: int = 0, send_welcome: bool = True, model: str = "XR23AHRCPP"):
+                 seed: int = 0, send_welcome: bool = True, model: str | None = None):
         if counts is None:
             paths = list(frame_paths) if frame_paths else [p for p in [default_frame_path()] if p is not None]
-            frames = [parse_frame(Path(p).read_text(), source=str(p)).counts for p in paths]
+            parsed = [parse_frame(Path(p).read_text(), source=str(p)) for p in paths]
+            frames = [f.counts for f in parsed]
             counts = np.stack(frames) if frames else rest_counts()[None]
+            if model is None and parsed:
+                model = parsed[0].model
+        model = "XR23AHRCPP" if model is None else str(model)
         counts = np.asarray(counts)
         if counts.ndim == 2:
             counts = counts[None]

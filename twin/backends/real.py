@@ -39,7 +39,7 @@ import numpy as np
 
 from twin.backends.allegro_can import AllegroCAN, HardwareFault, JointState
 from twin.backends.base import HandBackend, Observation
-from twin.backends.xela_ws import XelaClient
+from twin.backends.xela_ws import XelaClient, expected_model
 from twin.config import config_to_dict
 from twin.hand import HandSpec, load_hand
 
@@ -157,7 +157,8 @@ class RealBackend(HandBackend):
                               watchdog_s=c.watchdog_s)
         self.xela = XelaClient(c.xela.host, c.xela.port, open_timeout_s=c.xela.open_timeout_s,
                                reconnect_min_s=c.xela.reconnect_min_s, reconnect_max_s=c.xela.reconnect_max_s,
-                               max_clock_skew_s=c.xela.max_clock_skew_s)
+                               max_clock_skew_s=c.xela.max_clock_skew_s,
+                               expected_model=expected_model(self.spec.variant))  # XR23AHRCPP / XR23AHLCPP
         self.can.add_guard(_tactile_guard(self.xela))  # holds no reference to self (finalizer below)
         self._finalizer = weakref.finalize(self, _shutdown, self.can, self.xela)
         self._lo = np.asarray(self.spec.lower_rad, dtype=np.float64)

@@ -20,7 +20,14 @@ Integrity: the first 512 bytes are an HDF5 user block holding a seal, ``TWIN-TRI
 ``{"size": bytes, "crc32": of every byte after the user block}``; readers check it before HDF5 parses
 anything, so a truncated or bit-flipped file is one clear TrialError (a damaged HDF5 header can
 otherwise crash the HDF5 library itself). Files without a seal (written before it existed) are read
-unchecked. In addition every dataset carries the HDF5 fletcher32 checksum filter (per chunk), so bytes flipped
+unchecked. The seal is checked on every read with ``verify=True`` (one sequential read of the file).
+
+Metadata: the attributes (root, and ``sim/contacts``) carry their own CRC32, ``attrs_crc32``, over a
+canonical text of every other attribute; the seal repeats the root one. Both are checked on EVERY
+read, also with ``verify=False`` (it costs the 512-byte user block only), so a flipped byte never
+silently changes the object, seed, parameters, ... of a trial. Files written before the attribute
+checksum existed (no ``attrs_crc32`` attribute, no ``attrs_crc32`` in the seal) still load,
+unchecked, as before (backwards compatible). In addition every dataset carries the HDF5 fletcher32 checksum filter (per chunk), so bytes flipped
 anywhere in the data make the read fail instead of returning wrong numbers; a truncated file fails
 HDF5's end-of-file check on open. Files written before the checksum was added read the same (the
 filter is optional per dataset). Writes go to a hidden temporary name in the same folder, are
@@ -45,6 +52,8 @@ SCHEMA = "twin.trial"
 SCHEMA_VERSION = 1
 USERBLOCK = 512  # bytes reserved before the HDF5 superblock for the integrity seal
 SEAL_MAGIC = b"TWIN-TRIAL-SEAL "
+ATTRS_CRC = "attrs_crc32"  # attribute (and seal key): CRC32 of the other attributes, see _attrs_crc
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"  # HDF5 format spec: superblock at byte 0, 512, 1024, 2048, ...
 N_JOINTS = 16
 N_TAXELS = 368
 
@@ -213,6 +222,7 @@ def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) 
             f.attrs["success_json"] = json.dumps(meta.success, default=_json_default)
             f.attrs["extra_json"] = json.dumps(meta.extra, default=_json_default)
             f.attrs["n_ticks"] = T
+            f.attrs[ATTRS_CRC] = _attrs_crc(f.attrs)
             f.create_dataset("time_s", data=np.asarray(trial.time_s, np.float64), **ck)
             if trial.wall_time_s is not None:
                 f.create_dataset("wall_time_s", data=np.asarray(trial.wall_time_s, np.float64), **ck)
@@ -230,6 +240,7 @@ def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) 
                 if c is not None:
                     cg = g.create_group("contacts")
                     cg.attrs["link_names"] = json.dumps(list(c.link_names))
+                    cg.attrs[ATTRS_CRC] = _attrs_crc(cg.attrs)
                     cg.create_dataset("tick", data=np.asarray(c.tick, np.int32), **ck)
                     cg.create_dataset("link", data=np.asarray(c.link, np.int16), **ck)
                     cg.create_dataset("position_m", data=np.asarray(c.position_m, np.float32), **gz)
@@ -246,31 +257,73 @@ def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) 
     return path
 
 
+def _canon(v: Any) -> str:
+    """One attribute value as canonical text (type-tagged; floats exact, NaN included)."""
+    if isinstance(v, np.ndarray) and v.shape == ():
+        v = v.item()
+    if isinstance(v, bytes):
+        return "b" + v.hex()
+    if isinstance(v, str):
+        return "s" + v
+    if isinstance(v, (bool, np.bool_)):
+        return "?" + str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return f"i{int(v)}"
+    if isinstance(v, (float, np.floating)):
+        return "f" + float(v).hex()
+    a = np.asarray(v)
+    body = repr(a.tolist()) if a.dtype.kind == "O" else a.tobytes().hex()
+    return f"a{a.dtype.str}{a.shape}{body}"
+
+
+def _attrs_crc(attrs: Any) -> int:
+    """CRC32 of every attribute except ``attrs_crc32`` itself: sorted names, type-tagged values."""
+    items = [[k, _canon(attrs[k])] for k in sorted(attrs.keys()) if k != ATTRS_CRC]
+    return zlib.crc32(json.dumps(items, ensure_ascii=True).encode("ascii"))
+
+
 def _seal(p: Path) -> None:
-    """Write the size + CRC32 seal into the user block of a closed file."""
+    """Write the size + CRC32 seal (and the root attributes' CRC32) into the user block of a closed file."""
+    import h5py
+
+    with h5py.File(p, "r") as f:
+        attrs_crc = int(f.attrs[ATTRS_CRC])
     with open(p, "r+b") as fh:
         fh.seek(USERBLOCK)
         crc, size = 0, USERBLOCK
         while chunk := fh.read(1 << 20):
             crc = zlib.crc32(chunk, crc)
             size += len(chunk)
-        head = SEAL_MAGIC + json.dumps({"size": size, "crc32": crc}).encode() + b"\n"
+        head = SEAL_MAGIC + json.dumps({"size": size, "crc32": crc, ATTRS_CRC: attrs_crc}).encode() + b"\n"
         fh.seek(0)
         fh.write(head.ljust(USERBLOCK, b"\0"))
 
 
-def _check_seal(data: bytes, src: str) -> None:
-    """Raise TrialError if ``data`` (a whole file) carries a seal that does not match."""
-    if not data.startswith(SEAL_MAGIC):
-        return  # an unsealed (older) file: nothing to check
+def _parse_seal(head: bytes, src: str) -> dict | None:
+    """The seal in the user block ``head`` (the file's first bytes), or None for an unsealed file."""
+    if not head.startswith(SEAL_MAGIC):
+        return None  # an unsealed (older) file: nothing to check
     try:
-        seal = json.loads(data[len(SEAL_MAGIC):USERBLOCK].split(b"\n", 1)[0])
-        size, crc = int(seal["size"]), int(seal["crc32"])
+        seal = json.loads(head[len(SEAL_MAGIC):USERBLOCK].split(b"\n", 1)[0])
+        if not isinstance(seal, dict):
+            raise TypeError(f"a JSON {type(seal).__name__}, not an object")
+        seal["size"], seal["crc32"] = int(seal["size"]), int(seal["crc32"])
+        if ATTRS_CRC in seal:
+            seal[ATTRS_CRC] = int(seal[ATTRS_CRC])
     except (ValueError, KeyError, TypeError) as exc:
         raise _err(src, "field 'seal' (user block) is corrupt", exc) from exc
+    return seal
+
+
+def _check_seal(data: bytes, src: str) -> None:
+    """Raise TrialError if ``data`` (a whole file) carries a seal that does not match."""
+    seal = _parse_seal(data[:USERBLOCK], src)
+    if seal is None:
+        return
+    size, crc = seal["size"], seal["crc32"]
     if len(data) != size:
-        kind = "truncated" if len(data) < size else "has trailing bytes"
-        raise TrialError(f"{src}: file is {kind}: {len(data)} bytes, the seal says {size} (field 'seal.size')")
+        kind = "is truncated" if len(data) < size else "has trailing bytes"
+        raise TrialError(f"{src}: file {kind}: {len(data)} bytes, the seal says {size} (field 'seal.size')")
     got = zlib.crc32(memoryview(data)[USERBLOCK:])
     if got != crc:
         raise TrialError(f"{src}: file is corrupt: CRC32 {got:08x} does not match the seal {crc:08x} "
@@ -394,29 +447,72 @@ def _read(f, name: str, source: str) -> np.ndarray:
         raise _err(source, f"field '{name}' is corrupt or truncated", exc) from exc
 
 
+def _check_signature(fh, size: int, seal: dict | None, src: str) -> None:
+    """The HDF5 superblock signature must sit at byte 0 or 512, 1024, 2048, ... (HDF5 format spec)."""
+    if seal is not None and size < seal["size"]:
+        raise TrialError(f"{src}: file is truncated: {size} bytes, the seal says {seal['size']} (field 'seal.size')")
+    off = 0
+    while off + len(HDF5_SIGNATURE) <= size:
+        fh.seek(off)
+        if fh.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+            return
+        off = USERBLOCK if off == 0 else 2 * off
+    where = "byte 0" + (f" or {USERBLOCK}, {2 * USERBLOCK}, ..." if size >= USERBLOCK + 8 else "")
+    raise TrialError(f"{src}: not an HDF5 file: bad signature (field 'superblock': no HDF5 signature at {where}; "
+                     f"{size} bytes)")
+
+
 def _open(path: Path, verify: bool = True):
-    """Open a trial file for reading; with ``verify`` the whole file is read and its seal checked first."""
+    """Open a trial file for reading: ``(h5py.File, seal or None)``.
+
+    Always checks the user block (seal) and the HDF5 signature; with ``verify`` the whole file is
+    read and checked against the seal first.
+    """
     import h5py
 
     src = str(path)
     if not path.is_file():
-        raise TrialError(f"{src}: no such trial file")
-    size = path.stat().st_size
-    if size == 0:
-        raise TrialError(f"{src}: file is empty (0 bytes; truncated)")
+        raise TrialError(f"{src}: no such trial file (field 'path': missing or not a regular file)")
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            raise TrialError(f"{src}: file is empty (0 bytes; field 'superblock' missing, truncated)")
+        with open(path, "rb") as fh:
+            seal = _parse_seal(fh.read(USERBLOCK), src)
+            _check_signature(fh, size, seal, src)
+    except OSError as exc:
+        raise _err(src, "cannot read the file (field 'superblock')", exc) from exc
     try:
         if verify:
             try:
                 data = path.read_bytes()
             except OSError as exc:
-                raise _err(src, "cannot read the file", exc) from exc
+                raise _err(src, "cannot read the file (field 'seal')", exc) from exc
             _check_seal(data, src)
-            return h5py.File(io.BytesIO(data), "r")
-        return h5py.File(path, "r")
+            return h5py.File(io.BytesIO(data), "r"), seal
+        return h5py.File(path, "r"), seal
     except TrialError:
         raise
     except Exception as exc:
-        raise _err(src, f"not a readable HDF5 trial file ({size} bytes; truncated or corrupt)", exc) from exc
+        raise _err(src, f"not a readable HDF5 trial file (field 'superblock'; {size} bytes; truncated or corrupt)",
+                   exc) from exc
+
+
+def _check_attrs_crc(attrs: dict, sealed: int | None, src: str, where: str = "") -> None:
+    """Compare the attributes with their ``attrs_crc32`` attribute and the seal's copy (when present)."""
+    stored = attrs.get(ATTRS_CRC)
+    if stored is None and sealed is None:
+        return  # written before the attribute checksum existed: read unchecked (backwards compatible)
+    field = f"{where}{ATTRS_CRC}"
+    try:
+        stored = None if stored is None else int(stored)
+    except (TypeError, ValueError):
+        raise TrialError(f"{src}: attribute '{field}' is not an integer: {stored!r} (attributes are corrupt)") from None
+    got = _attrs_crc(attrs)
+    for name, want in ((f"attribute '{field}'", stored), ("the seal", sealed)):
+        if want is not None and want != got:
+            raise TrialError(f"{src}: attributes are corrupt: CRC32 {got:08x} of the {where or 'root '}attributes "
+                             f"does not match {name} ({want:08x}; field '{field}': metadata changed after writing)")
 
 
 def _attr_str(v: Any) -> str:
@@ -427,8 +523,8 @@ def _attr_str(v: Any) -> str:
     return str(v)
 
 
-def _header(f, src: str) -> tuple[TrialMeta, dict]:
-    """Parse and check the file attributes (schema, version, metadata)."""
+def _header(f, src: str, seal: dict | None = None) -> tuple[TrialMeta, dict]:
+    """Parse and check the file attributes (checksum, schema, version, metadata)."""
     try:
         keys = list(f.attrs.keys())
     except Exception as exc:
@@ -439,6 +535,7 @@ def _header(f, src: str) -> tuple[TrialMeta, dict]:
             attrs[k] = f.attrs[k]
         except Exception as exc:
             raise _err(src, f"attribute '{k}' is corrupt", exc) from exc
+    _check_attrs_crc(attrs, None if seal is None else seal.get(ATTRS_CRC), src)
     schema = _attr_str(attrs["schema"]) if "schema" in attrs else None
     if schema != SCHEMA:
         raise TrialError(f"{src}: attribute 'schema' is {schema!r}, expected {SCHEMA!r} (not a twin trial file)")
@@ -511,19 +608,22 @@ def read_info(path: str | os.PathLike, *, verify: bool = True) -> TrialInfo:
 
     With ``verify`` (default) the file's seal (size + CRC32 of all bytes) is checked first, so any
     truncation or flipped byte is found without decompressing the data (one sequential read of the
-    file). ``verify=False`` only parses the HDF5 headers (fastest; for trusted local files).
+    file). ``verify=False`` only parses the HDF5 headers (fastest; for trusted local files); the
+    attribute checksum is checked either way.
     """
     path = Path(path)
     src = str(path)
-    f = _open(path, verify)
+    f, seal = _open(path, verify)
+    at = "attributes"  # what was being read, for an error from deep inside HDF5
     try:
         with f:
-            meta, attrs = _header(f, src)
+            meta, attrs = _header(f, src, seal)
+            at = "dataset headers"
             T, has_sim = _check_layout(f, attrs, src)
     except TrialError:
         raise
     except Exception as exc:  # anything else the HDF5 library raises on a damaged file
-        raise _err(src, "file is corrupt", exc) from exc
+        raise _err(src, f"file is corrupt (field '{at}')", exc) from exc
     return TrialInfo(path=path, meta=meta, n_ticks=T, has_sim=has_sim, size_bytes=path.stat().st_size)
 
 
@@ -533,26 +633,38 @@ def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool =
     Detects: a missing/empty/truncated file, a wrong schema or schema_version, missing attributes
     or datasets, wrong shapes/dtypes (e.g. (T, 367, 3) tactile or float counts), and corrupt data
     (checksum / gzip errors) in any dataset it loads. ``verify`` checks the whole-file seal first
-    (size + CRC32); without it, corruption is caught per dataset by the fletcher32/gzip filters.
+    (size + CRC32); without it, corruption is caught per dataset by the fletcher32/gzip filters, and
+    the attributes by their own checksum (checked either way).
     """
     path = Path(path)
     src = str(path)
-    f = _open(path, verify)
+    f, seal = _open(path, verify)
+    at = "attributes"  # what was being read, for an error from deep inside HDF5
     try:
         with f:
-            meta, attrs = _header(f, src)
+            meta, attrs = _header(f, src, seal)
+            at = "dataset headers"
             _, has_sim = _check_layout(f, attrs, src)
             sim = None
             if load_sim and has_sim:
+                at = "sim"
                 g = f["sim"]
                 gs = src + ":sim"
                 nodes = _read(g, "object_nodes_m", gs) if "object_nodes_m" in g else None
                 contacts = None
                 if "contacts" in g:
+                    at = "sim/contacts"
                     cg = g["contacts"]
                     cs = src + ":sim/contacts"
                     try:
-                        names = json.loads(_attr_str(cg.attrs.get("link_names", "[]")))
+                        cattrs = {k: cg.attrs[k] for k in cg.attrs.keys()}
+                    except Exception as exc:
+                        raise _err(src, "attributes of 'sim/contacts' are corrupt", exc) from exc
+                    _check_attrs_crc(cattrs, None, src, "sim/contacts.")
+                    try:
+                        names = json.loads(_attr_str(cattrs.get("link_names", "[]")))
+                        if not isinstance(names, list):
+                            raise TypeError(f"a JSON {type(names).__name__}, not a list")
                     except Exception as exc:
                         raise _err(src, "attribute 'sim/contacts.link_names' is corrupt", exc) from exc
                     contacts = ContactLog(
@@ -561,6 +673,7 @@ def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool =
                         link_names=tuple(str(n) for n in names))
                 sim = SimState(object_pose=_read(g, "object_pose", gs), table_pos_m=_read(g, "table_pos_m", gs),
                                object_nodes_m=nodes, contacts=contacts)
+            at = "datasets"
             trial = Trial(
                 time_s=_read(f, "time_s", src), joint_pos_rad=_read(f, "joint_pos_rad", src),
                 joint_vel_rad_s=_read(f, "joint_vel_rad_s", src), leader_rad=_read(f, "leader_rad", src),
@@ -570,7 +683,7 @@ def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool =
     except TrialError:
         raise
     except Exception as exc:
-        raise _err(src, "file is corrupt", exc) from exc
+        raise _err(src, f"file is corrupt (field '{at}')", exc) from exc
     trial.validate(src)
     return trial
 

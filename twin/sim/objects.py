@@ -39,6 +39,12 @@ SHAPES = ("box", "cylinder", "sphere", "ellipsoid", "compound")
 PART_SHAPES = ("box", "cylinder", "sphere", "ellipsoid")
 SOFT_SHAPES = ("box", "cylinder", "sphere", "ellipsoid")
 CATEGORIES = ("trained", "untrained", "irregular")
+# Plausibility bounds for an object the Allegro hand (about 0.2 m long) can hold and drag; values
+# outside are typos (mm for m, g for kg) rather than objects.
+MAX_SIZE_M = 1.0
+MAX_MASS_KG = 20.0
+MAX_FRICTION = 10.0  # Coulomb coefficients of real materials stay well below this
+MAX_GRID_NODES = 32  # per axis: 32^3 FEM nodes is already far beyond a real-time soft body
 
 
 class ObjectSpecError(ConfigError):
@@ -48,8 +54,15 @@ class ObjectSpecError(ConfigError):
 def _check_size(size, where: str) -> None:
     if len(size) != 3:
         raise ValueError(f"{where}: expected 3 values, got {len(size)}")
-    if any(not s > 0 for s in size):
-        raise ValueError(f"{where}: sizes must be > 0, got {list(size)}")
+    if any(not 0 < s <= MAX_SIZE_M for s in size):
+        raise ValueError(f"{where}: sizes must be > 0 and <= {MAX_SIZE_M} m, got {list(size)}")
+
+
+def _check_range(name: str, v: float, lo: float, hi: float, unit: str = "", lo_open: bool = False) -> None:
+    """``lo <= v <= hi`` (``lo < v`` with ``lo_open``), else ValueError naming the field."""
+    ok = (lo < v if lo_open else lo <= v) and v <= hi
+    if not ok:
+        raise ValueError(f"{name}: must be {'>' if lo_open else '>='} {lo:g} and <= {hi:g}{unit}, got {v}")
 
 
 @dataclass(frozen=True)
@@ -67,6 +80,8 @@ class PartSpec:
         _check_size(self.size_m, "size_m")
         if self.axis not in ("x", "z"):
             raise ValueError(f"axis: must be 'x' or 'z', got {self.axis!r}")
+        if any(abs(p) > MAX_SIZE_M for p in self.pos_m):
+            raise ValueError(f"pos_m: each coordinate must be within +-{MAX_SIZE_M} m, got {list(self.pos_m)}")
 
 
 @dataclass(frozen=True)
@@ -81,8 +96,8 @@ class SoftParams:
     use_face_contact: bool = True
 
     def validate(self) -> None:
-        if len(self.grid) != 3 or any(g < 2 for g in self.grid):
-            raise ValueError(f"grid: need 3 node counts >= 2, got {list(self.grid)}")
+        if len(self.grid) != 3 or any(not 2 <= g <= MAX_GRID_NODES for g in self.grid):
+            raise ValueError(f"grid: need 3 node counts in 2..{MAX_GRID_NODES}, got {list(self.grid)}")
         for name in ("mu_Pa", "lambda_Pa"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
@@ -120,19 +135,24 @@ class ObjectSpec:
         if self.shape not in SHAPES:
             raise ValueError(f"shape: unknown shape {self.shape!r}; expected one of {SHAPES}")
         _check_size(self.size_m, "size_m")
-        if not self.mass_kg > 0:
-            raise ValueError(f"mass_kg: must be > 0, got {self.mass_kg}")
-        if not self.friction >= 0:
-            raise ValueError(f"friction: must be >= 0, got {self.friction}")
+        _check_range("mass_kg", self.mass_kg, 0.0, MAX_MASS_KG, " kg", lo_open=True)
+        for name in ("friction", "spinning_friction", "rolling_friction"):
+            _check_range(name, getattr(self, name), 0.0, MAX_FRICTION)
         if self.axis not in ("x", "z"):
             raise ValueError(f"axis: must be 'x' or 'z', got {self.axis!r}")
         if self.shape == "compound" and not self.parts:
             raise ValueError("parts: a compound object needs at least one [[parts]] entry")
+        if self.shape != "compound" and self.parts:
+            raise ValueError(f"parts: only a compound object has [[parts]] (shape is {self.shape!r})")
         if self.soft:
             if self.soft_params is None:
                 raise ValueError("soft_params: a soft object needs a [soft_params] table")
             if self.shape not in SOFT_SHAPES:
                 raise ValueError(f"shape: soft objects must be one of {SOFT_SHAPES}, got {self.shape!r}")
+            if self.shape == "cylinder" and self.axis != "x":
+                raise ValueError(f"axis: a soft cylinder must have axis = 'x', got {self.axis!r}")
+        elif self.soft_params is not None:
+            raise ValueError("soft_params: only a soft object (soft = true) takes a [soft_params] table")
 
     # ------------------------------------------------------------------ geometry
     def _primitive_mesh(self, shape: str, size, pos, axis: str):
@@ -225,7 +245,15 @@ def load_object_spec(name_or_path: str | os.PathLike) -> ObjectSpec:
     if not path.is_file():
         raise ObjectSpecError(f"{path}: object file not found (known: {', '.join(list_objects())})")
     try:
+        path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ObjectSpecError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); TOML files are UTF-8") from None
+    except OSError as exc:
+        raise ObjectSpecError(f"{path}: cannot read the object file: {exc}") from exc
+    try:
         spec = load_config(ObjectSpec, path)
     except ConfigError as exc:
         raise ObjectSpecError(str(exc)) from exc
+    if spec.source:
+        raise ObjectSpecError(f"{path}: field 'source' is set by the loader (the file's path), not in the file")
     return ObjectSpec(**{**spec.__dict__, "source": str(path)})
