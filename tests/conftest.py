@@ -10,10 +10,15 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# Test scheduling under ``pytest -n 2`` (``--dist loadgroup`` in pyproject.toml): the tests marked
-# ``@pytest.mark.xdist_group("realtime")`` run one after another on one worker. That group holds the
-# CAN, xela and real-backend tests (a 333 Hz PD loop and watchdogs timed on the wall clock) and the
-# tests that start two worker processes, so the real-time checks never share the 2 cores with them.
+# Time in the tests. The joints' motion is checked on the emulated hand's own clock
+# (``AllegroEmulator(lockstep=True)``: it waits for each PD reply), so those checks do not depend on
+# how busy the machine is; a late host is scheduled on that clock (``hold_torque``), not left to luck.
+# What must be timed on the wall clock (the 100 ms watchdogs, the 20 Hz pacing, reconnect back-off)
+# sits in one group, ``@pytest.mark.xdist_group("realtime")``, whose tests run one after another on one
+# worker under ``pytest -n 2`` (``--dist loadgroup`` in pyproject.toml); the tests that start several
+# processes are in it too, so they never share the 2 cores with a watchdog check. Each wall-clock bound
+# states its slack where it is asserted. ``tests/stress.sh`` runs the suite repeatedly beside busy
+# processes and counts failures per test.
 
 
 def shared_dir() -> Path:

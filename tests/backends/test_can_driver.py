@@ -25,13 +25,29 @@ pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests
 COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (facts)
 
 
-@pytest.fixture
-def rig(hand):
+def _rig(hand, lockstep: bool):
     ch = f"can-{uuid.uuid4().hex[:8]}"
     rec = BusRecorder(ch)
-    emu = AllegroEmulator(ch, spec=hand).start()
+    emu = AllegroEmulator(ch, spec=hand, lockstep=lockstep).start()
     drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=0.1).open()
-    yield emu, drv, rec
+    return emu, drv, rec
+
+
+@pytest.fixture
+def rig(hand):
+    """Driver, emulated hand in lockstep (its motion does not depend on the load) and a sniffer."""
+    emu, drv, rec = r = _rig(hand, lockstep=True)
+    yield r
+    drv.close()
+    emu.stop()
+    rec.close()
+
+
+@pytest.fixture
+def wall_rig(hand):
+    """As ``rig`` with the emulated hand on the wall clock, for the watchdog's timing."""
+    emu, drv, rec = r = _rig(hand, lockstep=False)
+    yield r
     drv.close()
     emu.stop()
     rec.close()
@@ -61,15 +77,16 @@ def test_pd_torque_frames_on_the_wire_are_the_pd_law(rig, hand):
     st = drv.wait_for_state(2.0)
     target = np.clip(st.q_rad + 0.2, hand.lower_rad, hand.upper_rad)
     drv.enable_pd(target)
-    time.sleep(0.6)
+    t0 = emu.time_s
+    assert wait_until(lambda: emu.time_s > t0 + 0.6, 30.0)  # 0.6 s on the hand's clock
     drv.disable_pd()
     drv.servo_off()
     time.sleep(0.05)
     cycles = drv.cycles()
     stats = drv.stats()
-    # the 3 ms PD clock gives ~200 cycles in 0.6 s here; a busy machine halves that now and then, so only
-    # "several per 20 Hz tick" is checked (speed belongs in benchmarks)
-    assert len(cycles) > 0.6 / 0.05 * 3 and stats.fault is None, len(cycles)
+    # one PD cycle for every position set of the 3 ms stream: ~200 in the hand's 0.6 s
+    assert np.all(np.diff([c.seq for c in cycles]) == 1) and stats.fault is None
+    assert len(cycles) >= 0.6 / 0.003 - 2, len(cycles)
     # 1) the PD law, recomputed here from the logged inputs
     for c in cycles:
         tau = (hand.kp * (c.q_des_rad - c.q_filt_rad) - hand.kd * c.dq_filt_rad_s) / 1200
@@ -98,7 +115,7 @@ def test_pd_torque_frames_on_the_wire_are_the_pd_law(rig, hand):
     assert np.abs(emu.q_rad - target).max() < np.abs(st.q_rad - target).max()
     all_pwm = np.array([c.pwm for c in cycles])
     assert np.all(np.abs(all_pwm) <= np.rint(hand.torque_limit_Nm * 1200))
-    assert 150 < stats.pd_rate_hz < 400  # paced by the 3 ms stream (loose: shared CPUs)
+    assert stats.pd_rate_hz > 0  # on our clock: its value depends on the load
 
 
 def test_malformed_can_frames_are_counted_and_ignored(rig, hand):
@@ -121,8 +138,8 @@ def test_malformed_can_frames_are_counted_and_ignored(rig, hand):
     assert np.abs(drv.latest().q_rad).max() < 3.0  # the foreign 30000-count frame was not used
 
 
-def test_vanished_hand_trips_watchdog_zero_torque_then_servo_off(rig, hand):
-    emu, drv, rec = rig
+def test_vanished_hand_trips_watchdog_zero_torque_then_servo_off(wall_rig, hand):
+    emu, drv, rec = wall_rig
     drv.servo_on()
     drv.set_periodic_read(3)
     st = drv.wait_for_state(2.0)
@@ -135,7 +152,9 @@ def test_vanished_hand_trips_watchdog_zero_torque_then_servo_off(rig, hand):
     assert wait_until(lambda: rec.by_msg_id(0x41))
     off = rec.by_msg_id(0x41)[-1].timestamp
     latency = off - last_pos
-    assert 0.09 <= latency <= 0.1 + 0.003 + 0.1, latency
+    # never before watchdog_s; at most 2 x watchdog_s (relaxed right after the PD thread itself was
+    # starved, AllegroCAN.STARVED_S) + a PD period + 50 ms of scheduling on a busy machine
+    assert 0.09 <= latency <= 2 * 0.1 + 0.003 + 0.05, latency
     after = [m for m in rec.msgs if m.timestamp > last_pos and (m.arbitration_id >> 2) in range(0x60, 0x64)]
     assert after and all(bytes(m.data) == b"\x00" * 8 for m in after[-4:])
     assert all(m.timestamp <= off for m in after)  # nothing torques the hand after servo off
@@ -145,3 +164,73 @@ def test_open_failure_is_a_clear_hardware_fault(hand):
     drv = AllegroCAN(hand, interface="no-such-interface", channel="x")
     with pytest.raises(HardwareFault, match="no-such-interface"):
         drv.open()
+
+
+@pytest.mark.parametrize("limit", ["upper", "lower"])
+def test_a_target_on_a_joint_limit_holds_the_hand_within_it(hand, limit):
+    """The PD loop holds each joint at its target, not 1 % beyond it: with the SDK filter's DC gain
+    of 0.99 the hand rested at q_des / 0.99, 17 mrad past a 1.72 rad limit. Then a late host PD loop,
+    scheduled on the emulated hand's clock (three 20 Hz ticks in which the hand keeps its last
+    torque), does not move a settled joint. Lockstep: the result does not depend on the load."""
+    ch = f"can-{uuid.uuid4().hex[:8]}"
+    emu = AllegroEmulator(ch, spec=hand, lockstep=True).start()
+    drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=0.5).open()
+    try:
+        drv.servo_on()
+        drv.set_periodic_read(3)
+        st = drv.wait_for_state(2.0)
+        drv.enable_pd(st.q_rad)
+        q_lim = hand.upper_rad if limit == "upper" else hand.lower_rad
+        sign = 1.0 if limit == "upper" else -1.0
+        drv.set_target(q_lim)
+        t0 = emu.time_s
+        assert wait_until(lambda: emu.time_s > t0 + 1.5, 60.0)  # 1.5 s on the hand's clock
+        # at rest within 0.5 mrad of the limit (PWM dead band 0.5 / kp = 0.13 mrad, a count 0.09 mrad)
+        assert np.abs(emu.q_rad - q_lim).max() < 5e-4, emu.q_rad - q_lim
+        assert np.abs(emu.dq_rad_s).max() < 0.01
+        # on its way there (a step of the target, torques saturated) no joint went past the limit by
+        # more than the filtered PD's overshoot (2.4 mrad)
+        q_sent = np.array([q for _, q, _ in list(emu.sent_sets)])
+        assert (sign * (q_sent - q_lim)).max() < 0.004
+        n0 = len(emu.sent_sets)
+        t1 = emu.time_s
+        emu.hold_torque(3 * 20)  # 60 stream periods = 0.18 s without a PD cycle reaching the hand
+        assert wait_until(lambda: emu.time_s > t1 + 0.5, 60.0)
+        q_after = np.array([q for _, q, _ in list(emu.sent_sets)[n0:]])
+        assert len(q_after) > 100 and drv.fault is None
+        # the held torque is the dead band's one PWM count (0.8 mNm) at most: on the frictionless
+        # emulated joint that drifts 2.4 mrad in 0.18 s, and the PD loop brings it back
+        assert (sign * (q_after - q_lim)).max() < 0.004
+        assert np.abs(q_after[-1] - q_lim).max() < 5e-4
+    finally:
+        drv.close()
+        emu.stop()
+
+
+def test_a_late_host_keeps_the_last_torque_on_the_emulated_hand(hand):
+    """The scheduled late host of the test above does reach the hand: while the torque is held the
+    joint accelerates (the PD loop is not there to brake it) and it overshoots a moving target."""
+    ch = f"can-{uuid.uuid4().hex[:8]}"
+    emu = AllegroEmulator(ch, spec=hand, lockstep=True).start()
+    drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=0.5).open()
+    try:
+        drv.servo_on()
+        drv.set_periodic_read(3)
+        st = drv.wait_for_state(2.0)
+        drv.enable_pd(st.q_rad)
+        target = st.q_rad.copy()
+        target[1] = st.q_rad[1] + 0.3
+        drv.set_target(target)
+        t0 = emu.time_s
+        assert wait_until(lambda: emu.time_s > t0 + 0.02, 30.0)  # accelerating toward the target
+        tau_held = emu.torque_Nm[1]
+        emu.hold_torque(40)
+        assert wait_until(lambda: emu.time_s > t0 + 1.0, 60.0)
+        taus = [e.time_s for e in emu.torque_events()]
+        assert taus and tau_held > 0
+        q1 = np.array([q[1] for _, q, _ in list(emu.sent_sets)])
+        assert q1.max() > target[1] + 0.02  # held torque carried it past (on time: no overshoot)
+        assert abs(emu.q_rad[1] - target[1]) < 0.005  # and the PD loop brought it back
+    finally:
+        drv.close()
+        emu.stop()

@@ -24,7 +24,10 @@ from twin.tactile.xela import parse_frame
 COUNT = 333.3 / 65536 * math.pi / 180
 SERVO_OFF, SERVO_ON = 0x41, 0x40
 PD_PERIOD = 0.003
-SLACK = 0.1  # scheduling slack on a shared 2-core machine
+# Watchdog latency on a busy machine: when the PD thread itself was not scheduled it relaxes its limit
+# to 2 x watchdog_s for a moment (AllegroCAN.STARVED_S), so the hand stops at most 2 x watchdog_s plus a
+# PD period plus this scheduling slack after the last good data; never before watchdog_s.
+SLACK = 0.05
 # Tests that are not about the watchdog's timing run with a load-tolerant one: on a shared 2-core CI
 # machine a starved process can miss the 83 Hz tactile stream for > 100 ms and trip the default 0.1 s.
 TOLERANT_WATCHDOG_S = 0.5
@@ -33,10 +36,14 @@ pytestmark = pytest.mark.xdist_group("realtime")
 
 
 class Rig:
-    def __init__(self, hand, real_dir, **cfg):
+    """The real backend on a virtual CAN bus and a loopback xela_server. ``lockstep``: the emulated
+    hand runs on its own clock and waits for each PD reply (see AllegroEmulator), so what the tests
+    check of the joints' motion does not depend on how busy the machine is."""
+
+    def __init__(self, hand, real_dir, lockstep: bool = False, **cfg):
         self.ch = f"real-{uuid.uuid4().hex[:8]}"
         self.rec = BusRecorder(self.ch)
-        self.emu = AllegroEmulator(self.ch, spec=hand).start()
+        self.emu = AllegroEmulator(self.ch, spec=hand, lockstep=lockstep).start()
         self.xela = XelaServerEmulator(frame_paths=[real_dir / "XR23AHRCPP_frame.json"]).start()
         self.cfg = RealConfig(can=CanConfig(interface="virtual", channel=self.ch),
                               xela=XelaConfig(port=self.xela.port, reconnect_min_s=0.02), **cfg)
@@ -51,7 +58,7 @@ class Rig:
 
 @pytest.fixture
 def rig(hand, real_dir):
-    r = Rig(hand, real_dir, watchdog_s=TOLERANT_WATCHDOG_S)
+    r = Rig(hand, real_dir, lockstep=True, watchdog_s=TOLERANT_WATCHDOG_S)
     yield r
     r.close()
 
@@ -63,6 +70,22 @@ def watchdog_rig(hand, real_dir):
     assert r.cfg.watchdog_s == 0.1
     yield r
     r.close()
+
+
+def warm_up(h: RealBackend, ticks: int) -> None:
+    """reset() and ``ticks`` steps holding the home pose. On a loaded machine the 83 Hz tactile stream
+    of the in-process server can itself pause past the 0.1 s watchdog, which then rightly trips before
+    the test has begun: start again then (5 tries)."""
+    for attempt in range(5):
+        try:
+            h.reset()
+            for _ in range(ticks):
+                h.command(h.spec.home_rad)
+                h.step()
+            return
+        except HardwareFault:
+            if attempt == 4:
+                raise
 
 
 def assert_torque_off_after(rec: BusRecorder, t_wall: float):
@@ -89,15 +112,23 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
         start = obs.joint_pos_rad.copy()
         goal = start.copy()
         goal[[1, 5, 9]] += 0.4
-        times, obs_list, q_emu = [], [], []
+        times, obs_list, q_emu, t_emu = [], [], [], []
         t0 = time.monotonic()
         for k in range(40):
             h.command(goal)
             obs = h.step()
             q_emu.append(rig.emu.q_rad)  # where the emulated hand is right after the observation
+            t_emu.append(rig.emu.time_s)
             times.append(obs.time_s)
             obs_list.append(obs)
         elapsed = time.monotonic() - t0
+        # the hand's clock runs slower than ours when this process is starved (lockstep): give it
+        # 1 s past the tick where the rate-limited target reached the goal, however many ticks
+        t_goal = t_emu[3]
+        while rig.emu.time_s < t_goal + 1.0 and len(obs_list) < 400:
+            h.command(goal)
+            obs_list.append(h.step())
+            q_emu.append(rig.emu.q_rad)
         cycles = h.can.cycles()
         meta = h.metadata()
     assert isinstance(obs, Observation)
@@ -105,24 +136,22 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
     assert obs.tactile_tokens.shape == (19, 48) and obs.tactile_tokens.dtype == np.float32
     np.testing.assert_array_equal(obs.tactile_counts, ref)
     np.testing.assert_array_equal(obs.tactile_tokens, hand.token_view(ref).astype(np.float32))
-    assert 40 * 0.05 - 0.06 <= elapsed <= 40 * 0.05 + 1.0  # paced by the 20 Hz clock
+    # paced by the 20 Hz clock (never faster; a late tick resynchronises rather than bursting, so
+    # even a starved caller stays within one period per tick of its own delay)
+    assert 40 * 0.05 - 0.06 <= elapsed <= 2 * 40 * 0.05, elapsed
     assert np.all(np.diff(times) > 0)
     # the hand follows the rate-limited command (0.1 rad/tick -> 0.4 rad after 4 ticks) and the
-    # observation reports where it is: over the last 20 ticks the mean position is within 0.1 rad of
-    # the goal on any machine (a wrong sign, scale or joint order is off by >= 0.3 rad) ...
-    q_mean = np.mean(q_emu[20:], axis=0)
-    obs_mean = np.mean([o.joint_pos_rad for o in obs_list[20:]], axis=0)
-    assert np.abs(q_mean - goal).max() < 0.1, q_mean - goal
-    assert np.abs(obs_mean - q_mean).max() < 0.05, obs_mean - q_mean
-    # ... and within 0.05 rad (observation within 0.02 rad of the hand) when this process ran the
-    # 3 ms PD loop on time: a starved one holds each torque for tens of ms and the stiff fingers ring,
-    # as the real hand would. Here the 95th-percentile gap is 7-15 ms (GIL), and with it <= 12 ms the
-    # worst seen over 14 runs, with one busy process beside them or none, was 0.031 rad (observation 0.010)
-    t_cyc = np.array([c.time_s for c in cycles])
-    gap_p95_s = np.percentile(np.diff(t_cyc[t_cyc >= t0 + 20 * 0.05]), 95)
-    if gap_p95_s <= 4 * PD_PERIOD:
-        assert np.abs(q_mean - goal).max() < 0.05, (gap_p95_s, q_mean - goal)
-        assert np.abs(obs_mean - q_mean).max() < 0.02, (gap_p95_s, obs_mean - q_mean)
+    # observation reports where it is. On the hand's clock the PD loop is always on time (lockstep),
+    # so the bounds are tight whatever the load: over the last 0.5 s of the hand's time the mean
+    # position is within 0.01 rad of the goal (a wrong sign, scale or joint order is off by >= 0.3 rad;
+    # the SDK filter's 1 % offset alone is 0.016 rad here), and the last observations within 0.02 rad
+    # of where the hand was right after them
+    t_set = np.array([t for t, _, _ in list(rig.emu.sent_sets)])
+    q_set = np.array([q for _, q, _ in list(rig.emu.sent_sets)])
+    q_mean = q_set[t_set >= t_set[-1] - 0.5].mean(axis=0)
+    assert np.abs(q_mean - goal).max() < 0.01, q_mean - goal
+    obs_q = np.array([o.joint_pos_rad for o in obs_list[-10:]])
+    assert np.abs(obs_q - np.array(q_emu[-10:])).max() < 0.02
     # every observation is a decoded position set the PD loop used
     readings = {c.q_rad.tobytes() for c in cycles}
     assert all(o.joint_pos_rad.tobytes() in readings for o in obs_list)
@@ -131,9 +160,10 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
     assert np.all(q_des >= hand.lower_rad) and np.all(q_des <= hand.upper_rad)
     # wire torques == the PD law of the logged inputs (decoded here with struct)
     n = len(cycles)
-    # the PD loop runs on its own 3 ms clock, not the 20 Hz one: 450-600 cycles in these 2 s here, but a
-    # busy machine halves that now and then (291 seen), so the check is only "several cycles per tick"
-    assert n > 40 * 3, n
+    # the PD loop runs on the hand's 3 ms stream, not the 20 Hz tick: one cycle for every position set
+    # (consecutive set numbers), and at least the 333 of the hand's last second
+    assert np.all(np.diff([c.seq for c in cycles]) == 1)
+    assert n >= 333, n
     for f in range(4):
         wire = np.array([struct.unpack("<4h", bytes(m.data)) for m in rig.rec.of(0x60 + f)], dtype=float)
         tau = np.array([np.clip((hand.kp * (c.q_des_rad - c.q_filt_rad) - hand.kd * c.dq_filt_rad_s) / 1200,
@@ -147,7 +177,7 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
     assert not rig.emu.servo_on
     assert meta["domain"] == "real" and meta["seed"] == 3 and meta["object"] == "bench"
     assert meta["params"]["real"]["can"]["interface"] == "virtual" and meta["transducer_id"] == "xela:XR23AHRCPP"
-    assert 150 < meta["pd_hz_measured"] < 400  # the 3 ms stream, not the 20 Hz tick (loose bound)
+    assert meta["pd_hz_measured"] > 0  # measured on our clock: its value depends on the load
 
 
 def test_commands_outside_limits_are_clamped_and_rate_limited(rig, hand):
@@ -176,17 +206,19 @@ def test_commands_outside_limits_are_clamped_and_rate_limited(rig, hand):
         assert h.clamped_commands > 0
         q_des = np.array([c.q_des_rad for c in h.can.cycles()])
         assert np.all(q_des >= hand.lower_rad) and np.all(q_des <= hand.upper_rad)
-        # the hand never left the (margined) limits
-        assert np.all(rig.emu.q_rad <= hand.upper_rad + 0.01)
+        # the hand never left the (margined) limits: every position the emulated hand sent (3 ms apart
+        # on its clock). The PD loop holds a joint at its target (no 1 % filter offset) and, on the
+        # hand's clock always on time (lockstep), does not overshoot the rate-limited target (0.1 mrad
+        # seen). What a late host does is checked on a schedule in test_can_driver.py.
+        q_sent = np.array([q for _, q, _ in list(rig.emu.sent_sets)])
+        assert (q_sent - hand.upper_rad).max() <= 0.001, (q_sent - hand.upper_rad).max()
+        assert np.all(rig.emu.q_rad <= hand.upper_rad + 0.01)  # moving down for 3 ticks
 
 
 def test_websocket_server_stops_mid_episode_torque_off_within_100ms(watchdog_rig, hand):
     rig = watchdog_rig
     h = rig.hand
-    h.reset()
-    for _ in range(5):
-        h.command(h.spec.home_rad)
-        h.step()
+    warm_up(h, 5)
     rig.xela.stop()
     with pytest.raises(HardwareFault, match="tactile data stale"):
         for _ in range(20):
@@ -195,7 +227,7 @@ def test_websocket_server_stops_mid_episode_torque_off_within_100ms(watchdog_rig
     last_good = h.xela.latest().rx_wall_s
     t_off = assert_torque_off_after(rig.rec, last_good)
     latency = t_off - last_good
-    assert 0.1 - 0.005 <= latency <= 0.1 + PD_PERIOD + SLACK, latency
+    assert 0.1 - 0.005 <= latency <= 2 * 0.1 + PD_PERIOD + SLACK, latency
     assert not rig.emu.servo_on
     # the backend stays stopped until reset()
     with pytest.raises(HardwareFault):
@@ -204,9 +236,8 @@ def test_websocket_server_stops_mid_episode_torque_off_within_100ms(watchdog_rig
         h.step()
     # recover: the server comes back on the same port, reset() servos on again
     rig.xela.start()
-    h.reset()
-    assert rig.emu.servo_on and h.fault is None
-    h.step()
+    warm_up(h, 1)
+    assert rig.emu.servo_on
 
 
 def test_malformed_websocket_frames_do_not_stop_the_hand(rig):
@@ -224,8 +255,7 @@ def test_malformed_websocket_frames_do_not_stop_the_hand(rig):
 def test_stale_websocket_frames_trip_the_watchdog(watchdog_rig):
     rig = watchdog_rig
     h = rig.hand
-    h.reset()
-    h.step()
+    warm_up(h, 1)
     rig.xela.go_stale()  # still sending, but the same frame again and again
     with pytest.raises(HardwareFault, match="tactile data stale"):
         for _ in range(20):
@@ -237,8 +267,7 @@ def test_stale_websocket_frames_trip_the_watchdog(watchdog_rig):
 def test_vanished_hand_is_a_safe_stop(watchdog_rig):
     rig = watchdog_rig
     h = rig.hand
-    h.reset()
-    h.step()
+    warm_up(h, 1)
     rig.emu.stop()  # CAN peer gone
     with pytest.raises(HardwareFault, match="joint data stale"):
         for _ in range(20):

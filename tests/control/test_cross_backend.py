@@ -66,7 +66,7 @@ def test_one_controller_three_backends(tmp_path, hand, real_dir):
     p_rep = write_trial(rep_trial, tmp_path / "replay.h5")
 
     ch = f"xb-{uuid.uuid4().hex[:8]}"
-    emu = AllegroEmulator(ch, spec=hand).start()
+    emu = AllegroEmulator(ch, spec=hand, lockstep=True).start()  # its motion independent of the load
     xela = XelaServerEmulator(frame_paths=[real_dir / "XR23AHRCPP_frame.json"]).start()
     try:
         # a generous watchdog: this test is about one controller on three backends, and on a loaded 2-core CI

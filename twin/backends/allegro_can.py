@@ -11,7 +11,7 @@ Protocol (facts §2, CAN protocol v4; 1 Mbit/s, 11-bit ids, little-endian payloa
 * Fingers on the bus: index 0, middle 1, ring 2, thumb 3 (= joints 4f .. 4f+3).
 
 The driver (:class:`AllegroCAN`) runs one thread that owns reception: it collects the four
-position frames of a cycle, filters them with the Allegro joint filter, and -- only once all four
+position frames of a cycle, filters them with the Allegro joint filter (unit DC gain), and -- only once all four
 have arrived, as the SDK does -- computes the host PD law
 ``tau = clip((kp * (q_des - q_f) - kd * dq_f) / 1200, +-torque_limit)`` and sends the four torque
 frames. The hand streams positions every 3 ms, so the PD loop runs at 333 Hz, paced by the hand.
@@ -328,18 +328,28 @@ class FilteredJoints(NamedTuple):
     dq_filt_rad_s: np.ndarray
 
 
-class JointFilter:
-    """The Allegro driver's joint filter (allegro_node.cpp), per joint::
+# The joint filter of the Allegro SDK (allegro_node.cpp): q_f = a*q_f + b*q_prev + b*q. Its DC gain
+# 2b / (1 - a) is 0.99, so a PD loop on q_f holds the joint at q_des / 0.99: 1 % beyond every target,
+# 0.017 rad past a 1.72 rad joint limit. The driver uses the unit-gain coefficient b = (1 - a) / 2 with
+# the same pole, so a target clamped to the joint limits keeps the hand within them.
+SDK_FILTER_A = 0.6
+SDK_FILTER_B = 0.198
+UNIT_GAIN_FILTER_B = (1.0 - SDK_FILTER_A) / 2.0  # 0.2
 
-        q_f  = a*q_f  + b*q_prev   + b*q                 (a = 0.6, b = 0.198)
+
+class JointFilter:
+    """The Allegro driver's joint filter (allegro_node.cpp form), per joint::
+
+        q_f  = a*q_f  + b*q_prev   + b*q                 (SDK: a = 0.6, b = 0.198)
         v    = (q_f - q_f_prev) / dt
         dq_f = a*dq_f + b*v_raw_prev + b*v               (v_raw = (q - q_prev)/dt)
 
-    Note the SDK's DC gain is (2b)/(1-a) = 0.99, so q_f settles 1 % short of q; the PD law acts on
-    q_f exactly as on the real driver. The first sample initialises the state (q_f = q, dq_f = 0).
+    The defaults reproduce the SDK, whose DC gain is (2b)/(1-a) = 0.99 (q_f settles 1 % short of q);
+    :class:`AllegroCAN` uses ``b = UNIT_GAIN_FILTER_B`` (see the note above). The first sample
+    initialises the state (q_f = q, dq_f = 0).
     """
 
-    def __init__(self, n: int = N_JOINTS, a: float = 0.6, b: float = 0.198):
+    def __init__(self, n: int = N_JOINTS, a: float = SDK_FILTER_A, b: float = SDK_FILTER_B):
         self.n, self.a, self.b = n, float(a), float(b)
         self._q_prev: np.ndarray | None = None
         self._qf = np.zeros(n)
@@ -475,7 +485,7 @@ class AllegroCAN:
         self._pd_lock = threading.RLock()  # a PD cycle's 4 frames vs. disabling the loop
         self._state_cv = threading.Condition()
         self.fault_event = threading.Event()
-        self._filter = JointFilter()
+        self._filter = JointFilter(b=UNIT_GAIN_FILTER_B)  # unit DC gain: holds q at q_des
         self._guards: list[Guard] = []
         self._cycles: collections.deque[PdCycle] = collections.deque(maxlen=log_cycles)
         self._cycle_times: collections.deque[float] = collections.deque(maxlen=1024)
@@ -779,7 +789,11 @@ class AllegroCAN:
             dt = period
         self._last_set_bus_t = bus_t if bus_t > 0 else None
         q = counts * RAD_PER_COUNT
-        if self._latest is None or now - self._latest.time_s > 10 * period:
+        # the gap in the stream, on the bus's clock where frames carry timestamps (a host that read
+        # a backlog late saw no gap in the signal), else on ours
+        gap_s = bus_t - prev_t if prev_t is not None and bus_t > 0 else (
+            now - self._latest.time_s if self._latest is not None else math.inf)
+        if self._latest is None or gap_s > 10 * period:
             self._filter.reset(q)  # first sample or a long gap: restart the filter at rest
         filt = self._filter.update(q, dt)
         self._n["sets"] += 1

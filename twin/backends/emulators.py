@@ -59,12 +59,21 @@ class AllegroEmulator:
     Joint model per joint: ``I * ddq = tau + tau_ext - b * dq`` (exact solution for piecewise
     constant torque), hard limits = spec limits widened by ``hard_margin_rad`` (velocity zeroed at a
     limit). Torques act only while the servo is on. ``q_rad`` / ``torque_Nm`` expose the truth.
+
+    Clocks. By default the joints move on the wall clock, as a real hand does: a host PD loop that
+    runs late (a busy machine) leaves its last torque acting for longer. With ``lockstep=True`` the
+    emulated hand has its own clock: after each position set it waits (up to ``reply_timeout_s`` of
+    wall time) for the host's four torque frames and then integrates exactly one stream period, so
+    the closed loop runs as if the host were always on time, whatever the load; position frames carry
+    the emulated time as their bus timestamp. :meth:`hold_torque` schedules a late host
+    deterministically: the next ``n`` replies are ignored and the hand keeps the torque it had.
     """
 
     def __init__(self, channel: str, *, interface: str = "virtual", spec=None, device_id: int = 0,
                  q0_rad: np.ndarray | None = None, inertia_kgm2: float = 2e-3, damping_Nms: float = 0.05,
                  hard_margin_rad: float = 0.1, hw_version: int = 4, serial: str = "EMU00001",
-                 bus_kwargs: dict | None = None, log_sets: int = 8192):
+                 bus_kwargs: dict | None = None, log_sets: int = 8192, lockstep: bool = False,
+                 reply_timeout_s: float = 0.25):
         if spec is None:
             from twin.hand import load_hand
 
@@ -72,6 +81,10 @@ class AllegroEmulator:
         self.spec = spec
         self.channel, self.interface, self.device_id = channel, interface, int(device_id)
         self.bus_kwargs = dict(bus_kwargs or {})
+        self.lockstep = bool(lockstep)
+        self.reply_timeout_s = float(reply_timeout_s)
+        if self.lockstep and interface == "virtual":
+            self.bus_kwargs.setdefault("preserve_timestamps", True)  # position frames carry emulated time
         self.inertia = float(inertia_kgm2)
         self.damping = float(damping_Nms)
         self.lo = np.asarray(spec.lower_rad, dtype=np.float64) - hard_margin_rad
@@ -88,6 +101,12 @@ class AllegroEmulator:
         self._streaming = True
         self._responding = True
         self._t_phys = time.monotonic()
+        self._t_emu = 0.0  # emulated time (s) in lockstep
+        self._t_wall0 = time.time()  # bus-timestamp origin of the emulated clock
+        self._t_start = time.monotonic()
+        self._reply_mask = 0  # fingers whose torque frame arrived since the last position set
+        self._host_pd = False  # a torque frame arrived since servo on: the host runs its PD loop
+        self._hold = 0  # replies still to ignore (hold_torque)
         self._bus = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -104,6 +123,8 @@ class AllegroEmulator:
         self._bus = can.Bus(interface=self.interface, channel=self.channel, **self.bus_kwargs)
         self._stop.clear()
         self._t_phys = time.monotonic()
+        self._t_wall0 = time.time() - self._t_emu
+        self._t_start = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="allegro-emulator", daemon=True)
         self._thread.start()
         return self
@@ -147,6 +168,17 @@ class AllegroEmulator:
         return self._servo
 
     @property
+    def time_s(self) -> float:
+        """Emulated time in s: stream periods integrated so far (lockstep), else wall time."""
+        return self._t_emu if self.lockstep else time.monotonic() - self._t_start
+
+    def hold_torque(self, n_periods: int) -> None:
+        """A late host, scheduled: ignore the torque frames of the next ``n_periods`` position sets,
+        so the hand keeps the torque it has (as it does when no PD cycle runs)."""
+        with self._lock:
+            self._hold = int(n_periods)
+
+    @property
     def period_ms(self) -> int:
         return self._period_ms
 
@@ -174,31 +206,42 @@ class AllegroEmulator:
 
     # ------------------------------------------------------------------ thread
     def _send(self, fr: CanFrame) -> None:
+        msg = fr.to_message()
+        if self.lockstep:
+            msg.timestamp = time.time()  # the bus keeps sender timestamps in lockstep
+        self._send_message(msg)
+
+    def _send_message(self, msg) -> None:
         bus = self._bus
         if bus is None:
             return
         try:
-            bus.send(fr.to_message())
+            bus.send(msg)
             self.counts["tx"] += 1
         except Exception:  # noqa: BLE001
             self.counts["tx_err"] += 1
 
     def _advance(self, now: float) -> None:
+        """Integrate the wall time since the last call (at most 50 ms at once)."""
         with self._lock:
             h = min(now - self._t_phys, 0.05)
             self._t_phys = now
-            if h <= 0:
-                return
-            tau = (self._tau if self._servo else 0.0) + self._tau_ext
-            b, inertia = self.damping, self.inertia
-            e = math.exp(-b * h / inertia)
-            v_inf = tau / b
-            q = self._q + v_inf * h + (self._dq - v_inf) * (inertia / b) * (1.0 - e)
-            dq = v_inf + (self._dq - v_inf) * e
-            hit = (q < self.lo) | (q > self.hi)
-            self._q = np.clip(q, self.lo, self.hi)
-            dq[hit] = 0.0
-            self._dq = dq
+            self._integrate(h)
+
+    def _integrate(self, h: float) -> None:
+        """Advance the joints by ``h`` s under the torque in force (caller holds the lock)."""
+        if h <= 0:
+            return
+        tau = (self._tau if self._servo else 0.0) + self._tau_ext
+        b, inertia = self.damping, self.inertia
+        e = math.exp(-b * h / inertia)
+        v_inf = tau / b
+        q = self._q + v_inf * h + (self._dq - v_inf) * (inertia / b) * (1.0 - e)
+        dq = v_inf + (self._dq - v_inf) * e
+        hit = (q < self.lo) | (q > self.hi)
+        self._q = np.clip(q, self.lo, self.hi)
+        dq[hit] = 0.0
+        self._dq = dq
 
     def _handle(self, msg, now: float) -> None:
         try:
@@ -211,6 +254,7 @@ class AllegroEmulator:
             return
         if isinstance(rec, ServoCommand):
             self._servo = rec.on
+            self._host_pd = False
             if not rec.on:
                 with self._lock:
                     self._tau = np.zeros(N_JOINTS)
@@ -221,8 +265,10 @@ class AllegroEmulator:
         elif isinstance(rec, TorqueCommand):
             f = rec.finger
             with self._lock:
-                if self._servo:
+                if self._servo and self._hold <= 0:
                     self._tau[4 * f:4 * f + 4] = rec.torque_Nm
+                self._reply_mask |= 1 << f
+                self._host_pd = self._host_pd or self._servo
             self.counts["torque_frames"] += 1
             self.events.append(EmulatorEvent(now, "torque", rec))
         elif isinstance(rec, OtherFrame) and rec.is_remote:
@@ -237,15 +283,31 @@ class AllegroEmulator:
     def _emit_positions(self, now: float) -> None:
         with self._lock:
             q = self._q.copy()
+            self._reply_mask = 0
+            if self._hold > 0:
+                self._hold -= 1
         frames = [encode_position(f, q[4 * f:4 * f + 4], self.device_id) for f in range(N_FINGERS)]
         counts = np.concatenate([np.frombuffer(fr.data, dtype="<i2") for fr in frames]).astype(np.int64)
-        self.sent_sets.append((now, q, counts))
+        self.sent_sets.append((self._t_emu if self.lockstep else now, q, counts))
         for fr in frames:
-            self._send(fr)
+            if self.lockstep:
+                msg = fr.to_message()
+                msg.timestamp = self._t_wall0 + self._t_emu
+                self._send_message(msg)
+            else:
+                self._send(fr)
         self.counts["sets"] += 1
+
+    def _step_lockstep(self, period_s: float) -> None:
+        """Integrate exactly one stream period on the emulated clock."""
+        with self._lock:
+            self._integrate(period_s)
+        self._t_emu += period_s
 
     def _run(self) -> None:
         next_emit: float | None = None
+        self._last_emit_wall = time.monotonic()
+        self._waiting_reply = False
         while not self._stop.is_set():
             bus = self._bus
             if bus is None:
@@ -255,12 +317,15 @@ class AllegroEmulator:
             if period > 0 and next_emit is None:
                 next_emit = now + period
             timeout = 0.005 if next_emit is None else min(max(next_emit - now, 0.0), 0.005)
+            if self._waiting_reply:
+                timeout = 0.001  # recv returns as soon as the reply's frames arrive
             try:
                 msg = bus.recv(timeout=timeout)
             except Exception:  # noqa: BLE001 - bus closed under us
                 break
             now = time.monotonic()
-            self._advance(now)
+            if not self.lockstep:
+                self._advance(now)
             if msg is not None:
                 self._handle(msg, now)
             period = self._period_ms / 1000.0
@@ -268,6 +333,15 @@ class AllegroEmulator:
                 next_emit = None
                 continue
             if next_emit is not None and now >= next_emit:
+                if self.lockstep:
+                    # the host's reply to the last set (all four torque frames), unless it does not
+                    # run a PD loop or is later than reply_timeout_s (then the hand keeps its torque)
+                    waiting = self._servo and self._host_pd and self._reply_mask != 0x0F
+                    self._waiting_reply = waiting and now - self._last_emit_wall < self.reply_timeout_s
+                    if self._waiting_reply:
+                        continue
+                    self._step_lockstep(period)
+                self._last_emit_wall = now
                 if self._streaming:
                     self._emit_positions(now)
                 next_emit += period
