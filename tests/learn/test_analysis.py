@@ -24,9 +24,21 @@ def test_analyze_writes_figures(trained_run, trial_dirs, tmp_path, capsys):
     assert len(s["pca_explained_variance_ratio"]) == 2
 
 
-def test_bench_quick_losses_equal():
-    from twin.learn.bench import bench
+def test_bench_tiny_shape_keys_and_losses_match():
+    """The learn bench section at a tiny shape: every key is there and the fast paths give the
+    reference loss (no assertion on speed)."""
+    from twin.learn.bench import VARIANTS, bench
 
-    r = bench(quick=True)
-    assert r["losses_equal"] is True and r["params_vit_lstm"] == 1_580_836
-    assert r["policy_tick_ms_mean"] > 0 and r["train_seq_per_s_batched"] > 0
+    r = bench(quick=True, batch=2, ticks=12, reps=1)
+    assert r["batch_B_x_T"] == "2x12" and r["params_vit_lstm"] == 1_580_836 and r["torch_threads_training"] == 1
+    for name, _, _ in VARIANTS:
+        for key in ("loss", "grad_rel_err", "step_s", "train_seq_per_s"):
+            assert f"{key}_{name}" in r, f"{key}_{name}"
+        assert r[f"step_s_{name}"] > 0
+    assert {"speedup_fast", "speedup_fast_bf16", "policy_tick_ms_mean"} <= set(r)
+    assert r["losses_match"] is True
+    assert abs(r["loss_fast"] - r["loss_reference"]) <= 1e-6 * r["loss_reference"]
+    assert r["grad_rel_err_fast"] < 1e-5
+    assert "bf16_loss_3_sig" in r and abs(r["loss_fast_bf16"] - r["loss_reference"]) <= 1e-3 * r["loss_reference"]
+    assert r["grad_rel_err_fast_bf16"] < 2e-2
+    assert r["policy_tick_ms_mean"] > 0

@@ -15,9 +15,19 @@ Ablations (``ModelConfig.kind``): ``"lstm_only"`` replaces the ViT by one Linear
 returned "state" is (h, zeros) so analysis code treats all three alike).
 
 Because the encoder does not depend on the recurrent state, :meth:`TactileModel.encode` runs it over
-all (B, T) steps in one batch; :meth:`TactileModel.forward_sequence` then unrolls only the cell.
-:meth:`TactileModel.forward` is the one-tick call used by the policy (and by the per-step reference
-:meth:`TactileModel.forward_sequence_stepwise`, which agrees with the batched path to 1e-5).
+all (B, T) steps in one batch; :meth:`TactileModel.forward_sequence` then runs the recurrence over the
+whole sequence in one fused ``nn.LSTM`` kernel call that uses the LSTMCell's own parameters (the same
+layout: ``weight_ih`` (2000, 36), ``weight_hh`` (2000, 500), ``bias_ih``/``bias_hh`` (2000,), gates
+i, f, g, o), so checkpoints keep the ``cell.*`` keys. This is exact only when every tick's input is
+known in advance (teacher forcing). :meth:`TactileModel.forward` is the one-tick call used by the
+policy, by the closed-loop unroll :meth:`TactileModel.forward_sequence_closed_loop` (inputs mixed with
+the previous prediction, as the policy does at run time) and by the per-step reference
+:meth:`TactileModel.forward_sequence_stepwise`; all agree with the fused path to 1e-5.
+
+The last encoder layer computes only the CLS row (its query, attention and MLP): the other 19 rows of
+that layer's output are never read (the feature is ``LN(z[:, 0])`` and the returned attention is the
+CLS row), so the result is the same as the full layer. ``TactileModel.use_fast_paths(False)`` switches
+both shortcuts off (the reference used by the tests and ``twin bench``).
 
 Dead sensor modules (``HandSpec.tokens.alive``) are excluded from attention as padded keys when
 ``ModelConfig.mask_dead_tokens`` is true (their embedding is still computed; it is just never attended).
@@ -94,6 +104,11 @@ class SequenceOutput(NamedTuple):
     state: State
 
 
+def closed_loop_mix(pred: Tensor, obs: Tensor, ratio: float) -> Tensor:
+    """The run-time input of one tick: ``ratio * pred + (1 - ratio) * obs`` (normalised, same shape)."""
+    return ratio * pred + (1.0 - ratio) * obs
+
+
 def sinusoidal_encoding(n_pos: int, dim: int) -> Tensor:
     """(n_pos, dim) fixed sin/cos positional encoding (Vaswani et al.)."""
     pos = torch.arange(n_pos, dtype=torch.float64)[:, None]
@@ -118,16 +133,22 @@ class EncoderLayer(nn.Module):
         self.fc1 = nn.Linear(d, mlp_dim)
         self.fc2 = nn.Linear(mlp_dim, d)
 
-    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """x (N, S, d); key_mask (S,) bool True = attend. Returns (x', CLS attention (N, S) head-mean)."""
+    def forward(self, x: Tensor, key_mask: Tensor | None = None, cls_only: bool = False) -> tuple[Tensor, Tensor]:
+        """x (N, S, d); key_mask (S,) bool True = attend. Returns (x', CLS attention (N, S) head-mean).
+
+        ``cls_only``: compute only row 0 (CLS) of the output, x' (N, 1, d); keys and values still come
+        from all S rows, so that row equals row 0 of the full layer.
+        """
         N, S, d = x.shape
         h = self.n_heads
         q, k, v = self.qkv(self.ln1(x)).reshape(N, S, 3, h, d // h).permute(2, 0, 3, 1, 4)  # (N, h, S, dh)
-        scores = (q @ k.transpose(-1, -2)) / math.sqrt(d // h)  # (N, h, S, S)
+        if cls_only:
+            q, x = q[:, :, :1], x[:, :1]
+        scores = (q @ k.transpose(-1, -2)) / math.sqrt(d // h)  # (N, h, Sq, S), Sq = 1 or S
         if key_mask is not None:
             scores = scores.masked_fill(~key_mask, float("-inf"))
         attn = scores.softmax(dim=-1)
-        z = (attn @ v).transpose(1, 2).reshape(N, S, d)
+        z = (attn @ v).transpose(1, 2).reshape(N, q.shape[2], d)
         x = x + self.proj(z)
         x = x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
         return x, attn[:, :, 0, :].mean(dim=1)
@@ -151,6 +172,7 @@ class TactileViT(nn.Module):
         self.ln_out = nn.LayerNorm(d)
         mask = torch.tensor([True] + [bool(a) for a in cfg.alive]) if cfg.mask_dead_tokens else None
         self.register_buffer("key_mask", mask, persistent=False)
+        self.cls_only_last = True  # the last layer computes the CLS row only (same result, less work)
 
     def forward(self, tokens: Tensor, return_attention: bool = False) -> tuple[Tensor, Tensor | None]:
         lead = tokens.shape[:-2]
@@ -159,8 +181,9 @@ class TactileViT(nn.Module):
         z = torch.cat([self.cls.expand(e.shape[0], -1, -1), e], dim=1) + self.pos
         mask = None if self.key_mask is None or bool(self.key_mask.all()) else self.key_mask
         atts = []
-        for layer in self.layers:
-            z, a = layer(z, mask)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            z, a = layer(z, mask, cls_only=self.cls_only_last and i == last)
             atts.append(a[:, 1:])
         feat = self.ln_out(z[:, 0]).reshape(*lead, -1)
         att = torch.stack(atts, dim=1).reshape(*lead, len(self.layers), N_TOKENS) if return_attention else None
@@ -195,10 +218,43 @@ class TactileModel(nn.Module):
         self.head_joint = nn.Linear(cfg.hidden, N_JOINTS)
         self.head_leader = nn.Linear(cfg.hidden, N_JOINTS)
         self.head_tactile = nn.Linear(cfg.hidden, N_TACTILE)
+        self.fused_lstm = True  # forward_sequence: one nn.LSTM call instead of the LSTMCell loop
 
     @property
     def recurrent(self) -> bool:
         return self.cfg.kind != "vit_only"
+
+    def use_fast_paths(self, enabled: bool = True) -> "TactileModel":
+        """Fused LSTM in :meth:`forward_sequence` and the CLS-only last encoder layer (both exact; on by
+        default). ``False`` gives the reference computation: the LSTMCell loop and full encoder layers."""
+        self.fused_lstm = bool(enabled)
+        if isinstance(self.encoder, TactileViT):
+            self.encoder.cls_only_last = bool(enabled)
+        return self
+
+    def _lstm_template(self) -> nn.LSTM:
+        """A parameterless (meta-device) ``nn.LSTM`` of the cell's sizes, called with the cell's tensors."""
+        lstm = self.__dict__.get("_lstm")
+        if lstm is None:  # kept out of the module tree: no parameters, no state-dict keys of its own
+            lstm = nn.LSTM(self.cell.input_size, self.cell.hidden_size, batch_first=True, device="meta")
+            self.__dict__["_lstm"] = lstm
+        return lstm
+
+    def _unroll(self, x: Tensor, state: State) -> tuple[Tensor, State]:
+        """x (B, T, d+16), state (h, c) each (B, hidden) -> (H (B, T, hidden), final (h, c))."""
+        if self.fused_lstm:
+            c = self.cell
+            params = {"weight_ih_l0": c.weight_ih, "weight_hh_l0": c.weight_hh,
+                      "bias_ih_l0": c.bias_ih, "bias_hh_l0": c.bias_hh}
+            h0, c0 = (s.to(x.dtype)[None] for s in state)  # (1, B, hidden): nn.LSTM's layers-first layout
+            H, (hT, cT) = torch.func.functional_call(self._lstm_template(), params, (x, (h0, c0)))
+            return H, (hT[0], cT[0])
+        hs = []
+        h, c = state
+        for t in range(x.shape[1]):
+            h, c = self.cell(x[:, t], (h, c))
+            hs.append(h)
+        return torch.stack(hs, dim=1), (h, c)
 
     def initial_state(self, batch: int, device=None, dtype=torch.float32) -> State:
         z = torch.zeros(batch, self.cfg.hidden, device=device, dtype=dtype)
@@ -239,22 +295,16 @@ class TactileModel(nn.Module):
                          return_hidden: bool = False, return_attention: bool = False) -> SequenceOutput:
         """Teacher-forced unroll: tactile (B, T, 19, 48), joints (B, T, 16).
 
-        The encoder runs over all B*T steps in one batch; only the cell is stepped. The heads run once
-        over the stacked hidden states.
+        The encoder runs over all B*T steps in one batch; the recurrence runs in one fused LSTM call
+        (``fused_lstm``; else the LSTMCell loop). The heads run once over the stacked hidden states.
         """
         feats, att = self.encode(tactile, return_attention)  # (B, T, d)
-        B, T = feats.shape[:2]
+        B = feats.shape[0]
         x = torch.cat([feats, joints.to(feats.dtype)], dim=-1)  # (B, T, d+16)
         if self.recurrent:
             if state is None:
                 state = self.initial_state(B, x.device, x.dtype)
-            hs = []
-            h, c = state
-            for t in range(T):
-                h, c = self.cell(x[:, t], (h, c))
-                hs.append(h)
-            H = torch.stack(hs, dim=1)
-            state = (h, c)
+            H, state = self._unroll(x, state)
         else:
             H = torch.tanh(self.cell(x))
             state = (H[:, -1], torch.zeros_like(H[:, -1]))
@@ -276,6 +326,31 @@ class TactileModel(nn.Module):
         cat = [torch.stack([getattr(o, k) for o in outs], dim=1) for k in StepOutput._fields]
         att = torch.stack(atts, dim=1) if return_attention and atts[0] is not None else None
         return SequenceOutput(*cat, torch.stack(hs, dim=1) if return_hidden else None, att, state)
+
+    def forward_sequence_closed_loop(self, tactile: Tensor, joints: Tensor, ratio: float,
+                                     state: State | None = None, feedback_grad: bool = False,
+                                     return_hidden: bool = False) -> SequenceOutput:
+        """Unroll with the run-time input mixing of ``twin.learn.policy``: tactile (B, T, 19, 48) and
+        joints (B, T, 16) observed (normalised); at tick t > 0 the model sees
+        ``closed_loop_mix(prediction made at t-1, observation at t, ratio)`` for both (tick 0: the
+        observation). ``ratio = 0`` is teacher forcing. ``feedback_grad``: back-propagate through the
+        fed-back predictions (default: they enter as constants). Step-wise (the inputs are not known
+        in advance); attention is not returned.
+        """
+        B, T = joints.shape[:2]
+        outs, hs = [], []
+        prev: StepOutput | None = None
+        for t in range(T):
+            tac_t, j_t = tactile[:, t], joints[:, t].to(tactile.dtype)
+            if prev is not None and ratio > 0.0:
+                pj, pt = (prev.joint, prev.tactile) if feedback_grad else (prev.joint.detach(), prev.tactile.detach())
+                j_t = closed_loop_mix(pj.to(j_t.dtype), j_t, ratio)
+                tac_t = closed_loop_mix(pt.to(tac_t.dtype).reshape(B, N_TOKENS, TOKEN_DIM), tac_t, ratio)
+            prev, state = self.forward(tac_t, j_t, state)
+            outs.append(prev)
+            hs.append(state[0])
+        cat = [torch.stack([getattr(o, k) for o in outs], dim=1) for k in StepOutput._fields]
+        return SequenceOutput(*cat, torch.stack(hs, dim=1) if return_hidden else None, None, state)
 
 
 def parameter_counts(model: nn.Module) -> dict[str, int]:

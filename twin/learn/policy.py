@@ -25,6 +25,7 @@ import torch
 
 from twin.backends.base import Observation
 from twin.learn.checkpoint import load_trained
+from twin.learn.model import closed_loop_mix
 
 
 class PolicyController:
@@ -75,8 +76,8 @@ class PolicyController:
         if self._prev_joint is None or r == 0.0:
             j_in, t_in = j_obs, t_obs
         else:
-            j_in = r * self._prev_joint + (1.0 - r) * j_obs
-            t_in = r * self._prev_tactile + (1.0 - r) * t_obs
+            j_in = closed_loop_mix(self._prev_joint, j_obs, r)
+            t_in = closed_loop_mix(self._prev_tactile, t_obs, r)
         out, self.state = self.model(t_in.reshape(1, 19, 48), j_in, self.state)
         self._prev_joint, self._prev_tactile = out.joint.float(), out.tactile.float()
         leader = self.normalizer.inverse("leader", out.leader.float().cpu().numpy().astype(np.float64)).reshape(16)

@@ -1,12 +1,29 @@
 """Training on mixed real + sim trials: ``twin train --config training/<name>.toml``.
 
-Teacher-forced, full BPTT over each (padded) trial: the encoder runs over all B*T ticks in one batch,
-the LSTM cell is unrolled, the loss is eq. 4-5 (``twin.learn.loss``). AdamW at a constant lr
-(1e-4 by default). On CUDA, autocast (bf16 where supported, else fp16 with a GradScaler).
+Full BPTT over each (padded) trial, loss eq. 4-5 (``twin.learn.loss``), AdamW (lr 1e-4 by default)
+with an optional linear warmup + cosine decay (``optim.lr_schedule``, ``warmup_steps``, ``min_lr``)
+and gradient-norm clipping (``optim.grad_clip_norm``).
+
+* Teacher forcing (``optim.closed_loop_ratio = 0``, the default): the encoder runs over all B*T ticks
+  in one batch and the LSTM over the whole sequence in one fused call (``TactileModel.forward_sequence``).
+* ``optim.closed_loop_ratio = r > 0``: the inputs of tick t are mixed with the model's own prediction
+  made at t-1, as the policy does at run time (``TactileModel.forward_sequence_closed_loop``, step-wise).
+* Autocast: on CUDA bf16 where supported, else fp16 with a GradScaler (``amp = "auto"``); on CPU off
+  unless ``amp = "bf16"``.
+* Data parallel: launched by ``torchrun --nproc_per_node N -m twin.learn.train --config ...`` every
+  process draws the same global batch of ``batch_size`` trials (same seeded sampler) and trains on its
+  contiguous share of ``batch_size / N``; gradients are averaged over the processes (``torch.distributed``,
+  gloo on CPU, nccl on CUDA with one GPU per process = ``LOCAL_RANK``), which equals one process on the
+  whole batch. Rank 0 alone validates, evaluates in the sim and writes the outputs.
+* Checkpoint selection: ``best.pt`` = lowest validation loss per step, or, with ``eval_every_steps > 0``
+  and ``eval_scenes``, the best closed-loop success rate of the policy in the sim on those scenes (ties:
+  lowest validation loss), evaluated every ``eval_every_steps`` steps and at the end.
 
 Outputs in ``out_dir``: config.toml, model.json, normalizer.json, last.pt / best.pt (resumable;
-``torch.load(weights_only=True)``), metrics.csv (step, split, domain, n_seq, loss, joint, leader,
-tactile, loss_per_step), tb/ (TensorBoard event files).
+``torch.load(weights_only=True)``; ``extra`` holds lr, grad norm, train loss, the optim config, the
+best success rate), metrics.csv (step, split, domain, n_seq, loss, joint, leader, tactile, loss_per_step),
+sim_eval.csv (step, object, orientation_deg, seed, success, aligned, held, axis_error_deg), tb/
+(TensorBoard event files; also train/lr, train/grad_norm, sim_eval/success_rate).
 """
 from __future__ import annotations
 
@@ -22,7 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from twin.config import load_config, save_config
+from twin.config import config_to_dict, load_config, save_config
 from twin.learn.checkpoint import (NORMALIZER_JSON, load_model_config, read_checkpoint, save_checkpoint,
                                    save_model_config)
 from twin.learn.data import Batch, DataConfig, MixedDataset, TrialSequence, collate, load_mixed
@@ -31,20 +48,29 @@ from twin.learn.model import ModelConfig, TactileModel, parameter_counts
 from twin.learn.normalizer import Normalizer
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclass
 class OptimConfig:
     steps: int = 20000  # optimiser steps (one batch each)
-    batch_size: int = 16  # trials per batch
-    lr: float = 1e-4
+    batch_size: int = 16  # trials per batch (global: split over the processes of a torchrun launch)
+    lr: float = 1e-4  # peak learning rate
+    lr_schedule: str = "constant"  # "constant" | "cosine" (decay to min_lr at the last step)
+    warmup_steps: int = 0  # linear warmup from lr / warmup_steps to lr
+    min_lr: float = 0.0  # floor of the cosine schedule
     weight_decay: float = 0.01
-    grad_clip_norm: float = 0.0  # 0 = off
+    grad_clip_norm: float = 0.0  # max global gradient L2 norm (0 = off)
     k_joint: float = 0.1
     k_leader: float = 0.1
     k_tactile: float = 0.1
     seed: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
-    amp: str = "auto"  # "auto" (bf16/fp16 on CUDA, off on CPU) | "bf16" | "fp16" | "off"
+    amp: str = "auto"  # "auto" (bf16/fp16 on CUDA, off on CPU) | "bf16" (CUDA or CPU) | "fp16" (CUDA) | "off"
     num_threads: int = 0  # torch CPU threads (0 = torch default)
+    fast_paths: bool = True  # fused LSTM + CLS-only last encoder layer (exact); false = reference loop
+    closed_loop_ratio: float = 0.0  # training-time input mixing with the model's predictions (0 = teacher forcing)
+    closed_loop_feedback_grad: bool = False  # back-propagate through the fed-back predictions
     log_every: int = 50  # steps between train-metric rows
     val_every: int = 500  # steps between validations (0 = only at the end)
     ckpt_every: int = 500  # steps between last.pt writes (always at the end)
@@ -55,6 +81,16 @@ class OptimConfig:
             raise ValueError("fields 'steps' >= 0, 'batch_size' > 0 and 'val_batch_size' > 0 are required")
         if self.lr <= 0:
             raise ValueError(f"field 'lr' must be positive, got {self.lr}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"field 'lr_schedule' must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"field 'warmup_steps' must be >= 0, got {self.warmup_steps}")
+        if not 0.0 <= self.min_lr <= self.lr:
+            raise ValueError(f"field 'min_lr' must be in [0, lr], got {self.min_lr}")
+        if self.grad_clip_norm < 0:
+            raise ValueError(f"field 'grad_clip_norm' must be >= 0 (0 = off), got {self.grad_clip_norm}")
+        if not 0.0 <= self.closed_loop_ratio <= 1.0:
+            raise ValueError(f"field 'closed_loop_ratio' must be in [0, 1], got {self.closed_loop_ratio}")
         if self.amp not in ("auto", "bf16", "fp16", "off"):
             raise ValueError(f"field 'amp' must be auto/bf16/fp16/off, got {self.amp!r}")
         if min(self.log_every, self.val_every, self.ckpt_every) < 0:
@@ -62,10 +98,29 @@ class OptimConfig:
 
 
 @dataclass
+class EvalScene:
+    """One validation scene of the closed-loop sim evaluation (``twin.control.tasks.run_sim_trial``)."""
+
+    object: str = "corrugated_box"  # objects/<name>.toml or an object file
+    orientation_deg: float = 90.0  # object yaw relative to the palm axis, deg (short objects: one pose)
+    seed: int = 0  # scene seed
+
+    def validate(self) -> None:
+        if not self.object:
+            raise ValueError("field 'object' is required")
+        if self.seed < 0:
+            raise ValueError(f"field 'seed' must be >= 0, got {self.seed}")
+
+
+@dataclass
 class TrainConfig:
     """A training experiment (``training/*.toml``)."""
 
     out_dir: str = "runs/vit_lstm"
+    eval_every_steps: int = 0  # closed-loop sim evaluation period, steps (0 = off; best.pt by val loss)
+    eval_ticks: int = 630  # control ticks per evaluation episode (31.5 s at 20 Hz)
+    eval_closed_loop_ratio: float = 0.5  # the policy's run-time mixing during evaluation (paper: 0.5)
+    eval_scenes: list[EvalScene] = field(default_factory=list)  # [[eval_scenes]] object, orientation_deg, seed
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -74,6 +129,19 @@ class TrainConfig:
     def validate(self) -> None:
         if not self.out_dir:
             raise ValueError("field 'out_dir' is required")
+        if self.eval_every_steps < 0:
+            raise ValueError(f"field 'eval_every_steps' must be >= 0, got {self.eval_every_steps}")
+        if self.eval_every_steps > 0 and not self.eval_scenes:
+            raise ValueError("field 'eval_every_steps' > 0 needs at least one [[eval_scenes]] entry")
+        if self.eval_ticks < 1:
+            raise ValueError(f"field 'eval_ticks' must be >= 1, got {self.eval_ticks}")
+        if not 0.0 <= self.eval_closed_loop_ratio <= 1.0:
+            raise ValueError(f"field 'eval_closed_loop_ratio' must be in [0, 1], got {self.eval_closed_loop_ratio}")
+
+    @property
+    def sim_eval(self) -> bool:
+        """True when best.pt is selected by closed-loop success in the sim."""
+        return self.eval_every_steps > 0 and bool(self.eval_scenes)
 
 
 @dataclass
@@ -83,8 +151,10 @@ class TrainResult:
     best: Path
     step: int
     train_loss: list[float]  # per logged step, the batch loss
-    val: dict[str, dict[str, float]]  # final validation: domain -> metrics
+    val: dict[str, dict[str, float]]  # final validation: domain -> metrics (rank 0; {} on the others)
     parameters: dict[str, int]
+    rank: int = 0  # this process in a torchrun launch
+    best_success: float | None = None  # closed-loop success rate of best.pt (eval_scenes), else None
 
 
 def resolve_device(device: str) -> torch.device:
@@ -94,11 +164,105 @@ def resolve_device(device: str) -> torch.device:
 
 
 def _amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
-    if device.type != "cuda" or amp == "off":
+    """Autocast dtype: CUDA "auto" = bf16 where supported, else fp16; CPU only with an explicit "bf16"."""
+    if amp == "off":
         return None
+    if device.type != "cuda":
+        if amp == "fp16":
+            raise ValueError("field 'optim.amp' = 'fp16' needs CUDA; use 'bf16' or 'off' on the CPU")
+        return torch.bfloat16 if amp == "bf16" else None
     if amp == "bf16" or (amp == "auto" and torch.cuda.is_bf16_supported()):
         return torch.bfloat16
     return torch.float16
+
+
+def lr_at(step: int, oc: OptimConfig) -> float:
+    """Learning rate of update number ``step`` (0-based): linear warmup over ``warmup_steps`` to ``lr``,
+    then constant or a cosine decay that reaches ``min_lr`` at the last step (``steps - 1``)."""
+    if oc.warmup_steps and step < oc.warmup_steps:
+        return oc.lr * (step + 1) / oc.warmup_steps
+    if oc.lr_schedule == "constant":
+        return oc.lr
+    span = max(oc.steps - 1 - oc.warmup_steps, 1)
+    p = min(max(step - oc.warmup_steps, 0) / span, 1.0)
+    return oc.min_lr + (oc.lr - oc.min_lr) * 0.5 * (1.0 + math.cos(math.pi * p))
+
+
+@dataclass
+class DistInfo:
+    """This process in a data-parallel launch (``torchrun`` environment); world 1 = a single process."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    initialized_here: bool = False  # this module opened the process group (and closes it)
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> tuple[DistInfo, torch.device]:
+    """Join the process group of a ``torchrun`` launch (``WORLD_SIZE`` > 1 in the environment) and pick
+    this process's device: ``cuda:LOCAL_RANK`` with nccl when ``device`` resolves to CUDA, else the CPU
+    with gloo. Without a launch (or a group already open): (rank 0 of 1 or the open group, the device)."""
+    import torch.distributed as dist
+
+    dev = resolve_device(device)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if dist.is_available() and dist.is_initialized():
+        info = DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+    elif world > 1:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if dev.type == "cuda":
+            dev = torch.device("cuda", local)
+            torch.cuda.set_device(dev)
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        info = DistInfo(dist.get_rank(), dist.get_world_size(), local, initialized_here=True)
+    else:
+        return DistInfo(), dev
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", info.local_rank)
+    return info, dev
+
+
+def shard(items: list, rank: int, world: int) -> list:
+    """This rank's contiguous share of a global batch (``len(items)`` must be a multiple of ``world``)."""
+    if len(items) % world:
+        raise ValueError(f"field 'optim.batch_size' ({len(items)}) must be a multiple of the {world} processes")
+    n = len(items) // world
+    return items[rank * n:(rank + 1) * n]
+
+
+def allreduce_gradients(params, world: int) -> None:
+    """Average the ``.grad`` of ``params`` over the ``world`` processes (one flat all-reduce; a missing
+    gradient counts as zeros). With equal shares of a batch and a per-sequence mean loss this gives the
+    gradient of the whole batch."""
+    import torch.distributed as dist
+
+    params = [p for p in params if p.requires_grad]
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    flat = torch.cat([p.grad.reshape(-1) for p in params])
+    dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+    flat /= world
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.grad.copy_(flat[offset:offset + n].view_as(p.grad))
+        offset += n
+
+
+def _allreduce_mean(x: float, world: int, device: torch.device) -> float:
+    """Mean of a float over the processes (the float itself when world is 1)."""
+    if world == 1:
+        return x
+    import torch.distributed as dist
+
+    t = torch.tensor([x], dtype=torch.float64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return float(t) / world
 
 
 def fit_normalizer(seqs: list[TrialSequence], min_range: dict[str, float] | None = None) -> Normalizer:
@@ -113,12 +277,19 @@ def batch_to_device(b: Batch, device: torch.device) -> dict[str, torch.Tensor]:
 
 
 def compute_loss(model: TactileModel, t: dict[str, torch.Tensor], k: dict[str, float], stepwise: bool = False,
-                 amp_dtype: torch.dtype | None = None) -> LossTerms:
-    """Teacher-forced loss of one batch (``stepwise``: the per-tick reference loop instead of the batched encoder)."""
+                 amp_dtype: torch.dtype | None = None, closed_loop_ratio: float = 0.0,
+                 feedback_grad: bool = False) -> LossTerms:
+    """Loss of one batch ``t`` (``batch_to_device``). Teacher-forced by default (``forward_sequence``:
+    fused or reference loop per ``model.use_fast_paths``); ``stepwise``: the per-tick reference;
+    ``closed_loop_ratio`` > 0: inputs mixed with the previous prediction (``forward_sequence_closed_loop``)."""
     dev = t["joint"].device
     with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-        fn = model.forward_sequence_stepwise if stepwise else model.forward_sequence
-        out = fn(t["tactile"], t["joint"])
+        if closed_loop_ratio > 0.0:
+            out = model.forward_sequence_closed_loop(t["tactile"], t["joint"], closed_loop_ratio,
+                                                     feedback_grad=feedback_grad)
+        else:
+            fn = model.forward_sequence_stepwise if stepwise else model.forward_sequence
+            out = fn(t["tactile"], t["joint"])
     return sequence_loss(out.joint, out.leader, out.tactile, t["joint"], t["leader"], t["tactile"], t["mask"], k)
 
 
@@ -185,20 +356,76 @@ class MetricLog:
                     self.tb.add_scalar(f"{split}/{dom}/{k}", m[k], step)
         self.fh.flush()
 
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        """TensorBoard-only scalars (lr, gradient norm, ...)."""
+        if self.tb is not None:
+            for k, v in values.items():
+                if math.isfinite(v):
+                    self.tb.add_scalar(k, v, step)
+
+    def write_sim_eval(self, step: int, rows: list[dict[str, Any]], rate: float) -> None:
+        """sim_eval.csv: one row per scene (``SIM_EVAL_FIELDS``); TensorBoard sim_eval/success_rate."""
+        path = self.path.with_name("sim_eval.csv")
+        new = not path.exists()
+        with open(path, "a", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=SIM_EVAL_FIELDS)
+            if new:
+                w.writeheader()
+            for r in rows:
+                w.writerow({"step": step, **{f: r[f] for f in SIM_EVAL_FIELDS[1:]}})
+        if self.tb is not None:
+            self.tb.add_scalar("sim_eval/success_rate", rate, step)
+
     def close(self) -> None:
         self.fh.close()
         if self.tb is not None:
             self.tb.close()
 
 
+SIM_EVAL_FIELDS = ["step", "object", "orientation_deg", "seed", "success", "aligned", "held", "axis_error_deg"]
+
+
+def evaluate_in_sim(checkpoint: str | os.PathLike, scenes: list[EvalScene], ticks: int,
+                    closed_loop_ratio: float = 0.5) -> list[dict[str, Any]]:
+    """Run the policy of ``checkpoint`` (model.json + normalizer.json beside it) closed-loop in the sim on
+    each scene (``twin.control.tasks.run_sim_trial``, ``ticks`` control ticks, then the paper's success
+    check); one row per scene: object, orientation_deg, seed, success, aligned, held, axis_error_deg.
+    Restores this process's torch thread count (the policy sets its own)."""
+    from twin.control.tasks import run_sim_trial
+
+    threads = torch.get_num_threads()
+    rows = []
+    try:
+        for sc in scenes:
+            tr = run_sim_trial(sc.object, sc.orientation_deg, sc.seed, "policy", ticks=ticks, evaluate=True,
+                               options={"checkpoint": str(checkpoint), "closed_loop_ratio": closed_loop_ratio})
+            ok = tr.meta.success or {}
+            rows.append({"object": sc.object, "orientation_deg": sc.orientation_deg, "seed": sc.seed,
+                         "success": bool(ok.get("success", False)), "aligned": bool(ok.get("aligned", False)),
+                         "held": bool(ok.get("held", False)), "axis_error_deg": ok.get("axis_error_deg", "")})
+    finally:
+        torch.set_num_threads(threads)
+    return rows
+
+
+def _check_eval_scenes(scenes: list[EvalScene]) -> None:
+    from twin.sim.objects import load_object_spec
+
+    for i, sc in enumerate(scenes):
+        try:
+            load_object_spec(sc.object)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"eval_scenes[{i}].object: {exc}") from exc
+
+
 def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device: str | None = None,
           steps: int | None = None, resume: bool = False, progress: bool = True, tensorboard: bool = True,
           config_path: str | None = None) -> TrainResult:
-    """Train ``cfg`` (overrides: ``out_dir``, ``device``, ``steps``); ``resume`` continues from last.pt."""
-    from tqdm import tqdm
+    """Train ``cfg`` (overrides: ``out_dir``, ``device``, ``steps``); ``resume`` continues from last.pt.
 
-    from twin.hand import load_hand
-
+    Inside a ``torchrun`` launch each process trains on its share of every batch (see the module
+    docstring); the returned TrainResult is the same on every rank (``rank`` tells which one this is).
+    """
     oc = cfg.optim
     if out_dir is not None:
         cfg.out_dir = str(out_dir)
@@ -207,16 +434,37 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
     if device is not None:
         oc.device = device
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dev = resolve_device(oc.device)
+    dist_info, dev = init_distributed(oc.device)
+    try:
+        return _train(cfg, out, dev, dist_info, resume, progress and dist_info.is_main,
+                      tensorboard and dist_info.is_main)
+    finally:
+        if dist_info.initialized_here:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, resume: bool, progress: bool,
+           tensorboard: bool) -> TrainResult:
+    from tqdm import tqdm
+
+    from twin.hand import load_hand
+
+    oc = cfg.optim
+    rank, world, main = dist_info.rank, dist_info.world, dist_info.is_main
+    shard([None] * oc.batch_size, 0, world)  # raises unless batch_size is a multiple of the processes
     if oc.num_threads > 0:
         torch.set_num_threads(oc.num_threads)
     amp_dtype = _amp_dtype(oc.amp, dev)
     k = {"joint": oc.k_joint, "leader": oc.k_leader, "tactile": oc.k_tactile}
+    if cfg.sim_eval:
+        _check_eval_scenes(cfg.eval_scenes)
 
     spec = load_hand()
     ds: MixedDataset = load_mixed(cfg.data, spec, progress=progress)
     last_path = out / "last.pt"
+    best_path = out / "best.pt"
     blob = None
     if not resume and last_path.exists():
         raise FileExistsError(f"{last_path}: a run already exists here; pass resume=True (--resume) or another out_dir")
@@ -227,16 +475,19 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
     else:
         norm = fit_normalizer(ds.training_sequences(), cfg.normalizer_min_range)
         cfg.model.alive = [bool(a) for a in spec.tokens.alive]
-    save_config(cfg, out / "config.toml")
-    save_model_config(cfg.model, out)
-    norm.save(out / NORMALIZER_JSON)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out / "config.toml")
+        save_model_config(cfg.model, out)
+        norm.save(out / NORMALIZER_JSON)
 
     torch.manual_seed(oc.seed)
     model = TactileModel(cfg.model).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=oc.lr, weight_decay=oc.weight_decay)
+    model.use_fast_paths(oc.fast_paths)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr_at(0, oc), weight_decay=oc.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     rng = np.random.default_rng(oc.seed)
-    step, best_val = 0, math.inf
+    step, best_val, best_success = 0, math.inf, -1.0
     if blob is not None:
         model.load_state_dict(blob["model"])
         if blob["optimizer"]:
@@ -248,77 +499,144 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
         if "torch" in blob["rng"]:
             torch.set_rng_state(blob["rng"]["torch"])
         step, best_val = int(blob["step"]), float(blob["best_val"])
+        best_success = float((blob.get("extra") or {}).get("best_success", -1.0))
+    if world > 1:  # the same start on every rank (the seed already makes it so; this makes it certain)
+        import torch.distributed as dist
+
+        for p in model.parameters():
+            dist.broadcast(p.data, src=0)
     sampler = ds.sampler(rng)
     val_seqs = ds.val_sequences()
     counts = parameter_counts(model)
     if progress:
+        mode = f"closed-loop ratio {oc.closed_loop_ratio:g}" if oc.closed_loop_ratio > 0 else "teacher forcing"
         print(f"twin train: {cfg.model.kind} {counts['total']:,} parameters on {dev}"
-              f"{' amp ' + str(amp_dtype).split('.')[-1] if amp_dtype else ''}; sources:", file=sys.stderr)
+              f"{' amp ' + str(amp_dtype).split('.')[-1] if amp_dtype else ''}, {mode}"
+              f"{f', {world} processes' if world > 1 else ''}; sources:", file=sys.stderr)
         for s in ds.summary():
             print(f"  {s}", file=sys.stderr)
 
-    log = MetricLog(out, enable_tb=tensorboard)
+    log = MetricLog(out, enable_tb=tensorboard) if main else None
     train_hist: list[float] = []
     window: dict[str, dict[str, float]] = {}
     val_metrics: dict[str, dict[str, float]] = {}
+    sim_rows: list[dict[str, Any]] = []
+    lr, grad_norm, loss = lr_at(max(step - 1, 0), oc), float("nan"), float("nan")
 
     def rng_state() -> dict:
         return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
 
-    def validate_now() -> None:
+    def extra() -> dict[str, Any]:
+        return {"lr": float(lr), "grad_norm": float(grad_norm), "loss": float(loss),
+                "best_success": float(best_success), "world_size": world, "optim": config_to_dict(oc),
+                "sim_eval": [dict(r) for r in sim_rows]}
+
+    def save_best() -> None:
+        save_checkpoint(best_path, model=model, step=step, rng_state=rng_state(), best_val=best_val, extra=extra())
+
+    def validate_now() -> float:
+        """Validation metrics (logged); returns the loss per step (inf without a validation split)."""
         nonlocal best_val, val_metrics
         if not val_seqs:
-            return
+            return math.inf
         val_metrics = evaluate(model, val_seqs, norm, dev, k, oc.val_batch_size, amp_dtype)
         log.write(step, "val", val_metrics)
         v = val_metrics["all"]["loss_per_step"]
-        if v < best_val:
+        if not cfg.sim_eval and v < best_val:
             best_val = v
-            save_checkpoint(out / "best.pt", model=model, step=step, rng_state=rng_state(), best_val=best_val)
+            save_best()
+        return v
+
+    def sim_eval_now() -> None:
+        """Closed-loop success on eval_scenes; best.pt = the highest (success rate, -val loss)."""
+        nonlocal best_val, best_success, sim_rows
+        v = validate_now()
+        cand = out / "eval_candidate.pt"
+        save_checkpoint(cand, model=model, step=step)
+        try:
+            sim_rows = evaluate_in_sim(cand, cfg.eval_scenes, cfg.eval_ticks, cfg.eval_closed_loop_ratio)
+        finally:
+            cand.unlink(missing_ok=True)
+        rate = sum(r["success"] for r in sim_rows) / len(sim_rows)
+        log.write_sim_eval(step, sim_rows, rate)
+        if (rate, -v) > (best_success, -best_val) or not best_path.exists():
+            best_success, best_val = rate, v
+            save_best()
 
     model.train()
     bar = tqdm(total=oc.steps, initial=step, desc=f"train {cfg.model.kind}", unit="step", disable=not progress,
                file=sys.stderr, dynamic_ncols=True)
     t0, n_seq = time.perf_counter(), 0
     while step < oc.steps:
-        draws = sampler.draw(oc.batch_size)
-        seqs = [ds.train[s][i] for s, i in draws]
+        draws = sampler.draw(oc.batch_size)  # the same global batch on every rank
+        seqs = shard([ds.train[s][i] for s, i in draws], rank, world)
         batch = collate(seqs, norm)
-        terms = compute_loss(model, batch_to_device(batch, dev), k, amp_dtype=amp_dtype)
+        lr = lr_at(step, oc)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        terms = compute_loss(model, batch_to_device(batch, dev), k, amp_dtype=amp_dtype,
+                             closed_loop_ratio=oc.closed_loop_ratio, feedback_grad=oc.closed_loop_feedback_grad)
         opt.zero_grad(set_to_none=True)
         scaler.scale(terms.total).backward()
-        if oc.grad_clip_norm > 0:
-            scaler.unscale_(opt)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), oc.grad_clip_norm)
+        if world > 1:
+            allreduce_gradients(model.parameters(), world)
+        scaler.unscale_(opt)
+        max_norm = oc.grad_clip_norm if oc.grad_clip_norm > 0 else math.inf
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm))
         scaler.step(opt)
         scaler.update()
         step += 1
-        n_seq += len(seqs)
-        loss = float(terms.total.detach())
+        n_seq += len(seqs) * world
+        loss = _allreduce_mean(float(terms.total.detach()), world, dev)
         if not math.isfinite(loss):
-            raise FloatingPointError(f"twin train: loss is {loss} at step {step} (lr {oc.lr}); stopping")
+            raise FloatingPointError(f"twin train: loss is {loss} at step {step} (lr {lr:.3g}); stopping")
         _accumulate(window, seqs, terms)
         bar.update(1)
         if oc.log_every and (step % oc.log_every == 0 or step == oc.steps):
             train_hist.append(loss)
-            log.write(step, "train", {d: _finish(a) for d, a in window.items()})
+            if main:
+                log.write(step, "train", {d: _finish(a) for d, a in window.items()})
+                log.scalars(step, {"train/lr": lr, "train/grad_norm": grad_norm, "train/loss_global": loss})
             window = {}
-            bar.set_postfix(loss=f"{loss:.4g}", seq_s=f"{n_seq / (time.perf_counter() - t0):.1f}")
-        if oc.val_every and step % oc.val_every == 0 and step < oc.steps:
+            bar.set_postfix(loss=f"{loss:.4g}", lr=f"{lr:.2g}", seq_s=f"{n_seq / (time.perf_counter() - t0):.1f}")
+        sim_eval_due = cfg.sim_eval and step % cfg.eval_every_steps == 0 and step < oc.steps
+        if main and sim_eval_due:
+            sim_eval_now()  # validates too
+        elif main and oc.val_every and step % oc.val_every == 0 and step < oc.steps:
             validate_now()
-        if oc.ckpt_every and step % oc.ckpt_every == 0 and step < oc.steps:
+        if main and oc.ckpt_every and step % oc.ckpt_every == 0 and step < oc.steps:
             save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
-                            best_val=best_val)
+                            best_val=best_val, extra=extra())
     bar.close()
-    validate_now()
-    save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
-                    best_val=best_val)
-    best_path = out / "best.pt"
-    if not val_seqs or not best_path.exists():  # no validation split: best = last
-        save_checkpoint(best_path, model=model, step=step, rng_state=rng_state(), best_val=best_val)
-    log.close()
-    return TrainResult(out, last_path, best_path, step, train_hist, val_metrics, counts)
+    if main:
+        if cfg.sim_eval:
+            sim_eval_now()
+        else:
+            validate_now()
+        save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
+                        best_val=best_val, extra=extra())
+        if not best_path.exists():  # no validation split: best = last
+            save_best()
+        log.close()
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+    return TrainResult(out, last_path, best_path, step, train_hist, val_metrics, counts, rank,
+                       best_success if cfg.sim_eval else None)
 
 
 def load_train_config(path: str | os.PathLike) -> TrainConfig:
     return load_config(TrainConfig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m twin.learn.train --config ...`` = ``twin train --config ...`` (the entry point for
+    ``torchrun --nproc_per_node N -m twin.learn.train --config ...``)."""
+    from twin.cli import main as twin_main
+
+    return twin_main(["train", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
