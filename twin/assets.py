@@ -1,7 +1,10 @@
 """Find the data folders (``urdf/``, ``objects/``, ``calibration/``, ``training/``).
 
 A source checkout reads them at the repository root; an installed wheel carries
-them as the package ``twin._assets`` (see ``setup.py``).
+them as the package ``twin._assets`` (see ``setup.py``). The TOML configs of ``training/``,
+``objects/`` and ``calibration/`` are also found by name (:func:`find_config`: ``vit_lstm``,
+``vit_lstm.toml`` or ``training/vit_lstm.toml``), so the commands in the docs work outside the
+checkout; ``twin configs`` lists them and where they live.
 """
 from __future__ import annotations
 
@@ -34,3 +37,39 @@ def asset_path(kind: str, name: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"asset {kind}/{name} not found at {path}")
     return path
+
+
+CONFIG_KINDS = ("training", "objects", "calibration")  # kinds whose TOML files are chosen by name
+
+
+def list_configs(kind: str) -> list[str]:
+    """Names (file stems) of the shipped TOML configs of one kind, sorted, e.g. ``["lstm_only", ...]``."""
+    return sorted(p.stem for p in asset_dir(kind).glob("*.toml"))
+
+
+def shipped_config(kind: str, name_or_path: str | Path) -> Path | None:
+    """The shipped config that ``name_or_path`` names -- ``"vit_lstm"``, ``"vit_lstm.toml"`` or
+    ``"training/vit_lstm.toml"`` for kind ``training`` -- or None when it names none."""
+    rel = Path(name_or_path)
+    if rel.is_absolute() or ".." in rel.parts:
+        return None
+    if len(rel.parts) > 1 and rel.parts[0] == kind:
+        rel = Path(*rel.parts[1:])
+    if len(rel.parts) != 1:
+        return None
+    path = asset_dir(kind) / (rel.name if rel.suffix == ".toml" else rel.name + ".toml")
+    return path if path.is_file() else None
+
+
+def find_config(kind: str, name_or_path: str | Path) -> Path:
+    """A config file given by path or by shipped name: an existing file wins, else the shipped config of
+    that name (:func:`shipped_config`), from a checkout or an installed wheel alike. FileNotFoundError
+    names the argument, the shipped names and where they live."""
+    path = Path(name_or_path).expanduser()
+    if path.is_file():
+        return path
+    shipped = shipped_config(kind, name_or_path)
+    if shipped is not None:
+        return shipped
+    raise FileNotFoundError(f"{name_or_path}: no such file, and no shipped {kind} config of that name "
+                            f"(shipped: {', '.join(list_configs(kind))}; in {asset_dir(kind)})")

@@ -97,12 +97,24 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+def _known_fields(unknown: set[str], fields: dict) -> str:
+    """``known: [...]`` for a short dataclass; for a long one the close matches of the unknown keys."""
+    if len(fields) <= 12:
+        return f"known: {sorted(fields)}"
+    import difflib
+
+    close = list(dict.fromkeys(m for u in sorted(unknown)  # best match first
+                               for m in difflib.get_close_matches(u, list(fields), n=2, cutoff=0.7)))
+    hint = f"did you mean {' or '.join(repr(m) for m in close)}? " if close else ""
+    return f"{hint}({len(fields)} known fields: {', '.join(sorted(fields)[:6])}, ...)"
+
+
 def _from_dict(cls: type[T], data: dict, where: str) -> T:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = set(data) - set(fields)
     if unknown:
-        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(fields)}")
+        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}; {_known_fields(unknown, fields)}")
     kwargs = {}
     for name, f in fields.items():
         if name in data:

@@ -6,9 +6,11 @@ from twin.render import probe_video
 
 
 def test_run_sim_then_replay_with_video(tmp_path, twin_cli):
-    out = twin_cli("run", "--backend", "sim", "--controller", "hold", "--ticks", "20", "--object", "stuffed_apple",
-                   "--no-eval", "--video", "run.mp4", cwd=tmp_path)
+    # a shipped object given by its path in the checkout works from any folder (here: no objects/ in it)
+    out = twin_cli("run", "--backend", "sim", "--controller", "hold", "--ticks", "20", "--object",
+                   "objects/stuffed_apple.toml", "--no-eval", "--video", "run.mp4", cwd=tmp_path)
     assert "trial      trials/run_sim_stuffed_apple_090deg_s0000.h5" in out.stdout
+    assert "pybullet build time" not in out.stderr
     tr = read_trial(tmp_path / "trials" / "run_sim_stuffed_apple_090deg_s0000.h5")
     assert tr.n_ticks == 20 and tr.meta.domain == "sim" and tr.sim is not None
     info = probe_video(tmp_path / "run.mp4")

@@ -235,3 +235,34 @@ def test_force_conversion_documented_constants():
     f = taxel_forces_N(counts[1], taxel_baseline(counts, "first"))
     assert f[5] == pytest.approx([100 * 0.000628, -100 * 0.000628, 1000 * 0.000729])
     assert taxel_forces_N(counts[2], taxel_baseline(counts, "min"))[7, 2] == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("width,height", [(640, 480), (320, 240)])
+def test_status_text_is_whole_inside_its_panel(hand, monkeypatch, width, height):
+    """The text panel shows the verdict and each criterion's result, every line whole (not cut with '~')
+    and inside the panel, for the success record the sim evaluator writes."""
+    from types import SimpleNamespace
+
+    from twin.render import frames
+
+    trial = make_trial(hand, T=3)
+    trial.meta.success = {"success": True, "aligned": True, "held": False, "axis_error_deg": 3.21,
+                          "long_object": True, "object_shift_m": 0.0123, "object_palm_distance_m": 0.0456,
+                          "table_moved_m": 0.0789, "criteria": {"max_axis_error_deg": 10.0, "hold_s": 3.0}}
+    trial.meta.object = "pet_bottle_bag"
+    cfg = RenderConfig(progress=False, width=width, height=height)
+    drawn: list[tuple[str, tuple[int, int], float]] = []
+    monkeypatch.setattr(frames, "_put", lambda img, text, org, scale=0.38, colour=None: drawn.append((text, org, scale)))
+    fake = SimpleNamespace(layout=frame_layout(cfg), trial=trial)
+    frames.FrameRenderer._draw_text(fake, np.zeros((height, width, 3), np.uint8), 1)
+    x, y, w, h = fake.layout.text
+    texts = [t for t, _, _ in drawn]
+    joined = " ".join(texts)
+    assert "success: yes" in texts and "aligned yes" in joined and "held no" in joined, texts
+    assert "axis error 3.21 deg" in joined, texts
+    if width >= 640:
+        assert "object: pet_bottle_bag" in texts and "orientation: 30 deg" in texts, texts
+    for text, (ox, oy), scale in drawn:
+        assert not text.endswith("~"), text
+        assert x <= ox and ox + frames.text_width_px(text, scale) <= x + w, (text, ox, w)
+        assert y < oy <= y + h, (text, oy)

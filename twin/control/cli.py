@@ -2,29 +2,39 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from twin.cli import UsageError, number_in
 
 if TYPE_CHECKING:
     from twin.control.demo import DemoConfig
 
 DEFAULT_TRIAL_DIR = Path("trials")
+ORIENTATION = number_in(float, 0.0, 180.0, unit="deg, the object's yaw; the paper's are 45, 68, 90, 113, 135")
+SEED = number_in(int, 0)
+TICKS = number_in(int, 1, unit="control ticks at 20 Hz")
+RATIO = number_in(float, 0.0, 1.0)
+WORKERS = number_in(int, 0)
+EMULATOR_HINT = ("no hardware? start `python -m twin.backends.emulators` and use [can] interface = \"udp_multicast\", "
+                 "channel = \"239.74.163.2\" with the [xela] defaults")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run one dragging trial (default: sim, embedded default scene, demonstrator)")
     p.add_argument("--backend", choices=["sim", "replay", "real"], default="sim")
     p.add_argument("--object", default=None, help="object name (objects/*.toml); default: the default scene's")
-    p.add_argument("--orientation", type=float, default=None, help="object yaw relative to the palm axis, deg")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--orientation", type=ORIENTATION, default=None,
+                   help="object yaw relative to the palm axis, 0..180 deg (default 90)")
+    p.add_argument("--seed", type=SEED, default=0, help="scene and randomisation seed, >= 0")
     p.add_argument("--controller", choices=["demo", "hold", "replay", "policy"], default=None,
                    help="default: demo on sim, replay (open loop) on replay/real")
     p.add_argument("--checkpoint", type=Path, help="policy checkpoint (--controller policy)")
-    p.add_argument("--closed-loop-ratio", type=float, default=0.5)
+    p.add_argument("--closed-loop-ratio", type=RATIO, default=0.5, help="policy: 0..1 (default 0.5)")
     p.add_argument("--trial", type=Path, help="trial file to replay (replay backend / replay controller)")
     p.add_argument("--config", type=Path, help="backend config TOML (real: CAN + xela_server settings)")
-    p.add_argument("--ticks", type=int, default=None, help="control ticks (default 630 = 31.5 s at 20 Hz)")
+    p.add_argument("--ticks", type=TICKS, default=None,
+                   help="control ticks, >= 1 (default 630 = 31.5 s of simulated time at 20 Hz)")
     p.add_argument("--out", "-o", type=Path, default=None, help="trial file to write")
     p.add_argument("--video", type=Path, default=None, help="also render the trial to this MP4")
     p.add_argument("--no-eval", action="store_true", help="skip the success evaluation (sim)")
@@ -37,15 +47,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     e = sub.add_parser("eval", help="success tables (object × orientation, k/n and %%) for a controller")
     e.add_argument("--controller", choices=["demo", "hold", "replay", "policy"], default="demo")
-    e.add_argument("--checkpoint", type=Path)
-    e.add_argument("--closed-loop-ratio", type=float, default=0.5)
-    e.add_argument("--objects", nargs="*", default=None, metavar="NAME|FILE.toml",
+    e.add_argument("--checkpoint", type=Path, help="policy checkpoint (--controller policy)")
+    e.add_argument("--closed-loop-ratio", type=RATIO, default=0.5, help="policy: 0..1 (default 0.5)")
+    e.add_argument("--objects", nargs="+", default=None, metavar="NAME|FILE.toml",
                    help="shipped names or object files (objects/*.toml format); default: the 4 trained objects")
-    e.add_argument("--orientations", nargs="*", type=float, default=[45.0, 90.0, 135.0],
-                   help="for long objects; short objects use one pose")
-    e.add_argument("--seeds", type=int, default=5, help="trials per object × orientation")
-    e.add_argument("--ticks", type=int, default=None)
-    e.add_argument("--workers", type=int, default=1)
+    e.add_argument("--orientations", nargs="+", type=ORIENTATION, default=[45.0, 90.0, 135.0],
+                   help="0..180 deg, for long objects; short objects use one pose")
+    e.add_argument("--seeds", type=number_in(int, 1), default=5, help="trials per object × orientation, >= 1")
+    e.add_argument("--ticks", type=TICKS, default=None, help="control ticks per trial, >= 1 (default 630)")
+    e.add_argument("--workers", type=WORKERS, default=1, help="local worker processes (0 = in-process)")
     e.add_argument("--ray", default=None, help="Ray address (or 'auto')")
     e.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
                    help="demonstrator settings (--controller demo); a copy is saved in --out")
@@ -73,7 +83,77 @@ def _summary(trial, path: Path) -> str:
     return "\n".join(lines)
 
 
+def _existing_file(path: Path | None, flag: str, what: str) -> None:
+    """UsageError naming ``flag`` unless ``path`` is None or an existing file."""
+    if path is not None and not path.is_file():
+        raise UsageError(flag, f"{path}: no such {what}")
+
+
+def check_controller_args(args: argparse.Namespace, controller: str) -> None:
+    """The files a controller needs (``--checkpoint`` for policy), given and present, before anything runs."""
+    if controller == "policy" and args.checkpoint is None:
+        raise UsageError("--checkpoint", "--controller policy needs a checkpoint: a .pt from `twin train` "
+                                         "(e.g. --checkpoint runs/vit_lstm/best.pt)")
+    _existing_file(args.checkpoint, "--checkpoint", "checkpoint file")
+
+
+def object_arg(name_or_path: str, flag: str) -> str:
+    """An ``--object``/``--objects`` value checked before any trial runs: a shipped name (also given as
+    ``objects/NAME.toml`` outside the checkout) or an object file of the ``objects/*.toml`` format.
+    Returns the shipped name or the path; UsageError naming ``flag``, the file and the field."""
+    from twin.assets import shipped_config
+    from twin.sim.objects import is_object_path, load_object_spec
+
+    if is_object_path(name_or_path) and not Path(name_or_path).is_file():
+        shipped = shipped_config("objects", name_or_path)
+        if shipped is not None:
+            name_or_path = shipped.stem
+    try:
+        load_object_spec(name_or_path)
+    except ValueError as exc:  # ObjectSpecError: names the file (and the field)
+        raise UsageError(flag, str(exc)) from None
+    return name_or_path
+
+
+def _check_run_args(args: argparse.Namespace) -> None:
+    """Every `twin run` mistake that can be seen before a trial starts: one UsageError naming the flag."""
+    controller = args.controller or ("demo" if args.backend == "sim" else "replay")
+    check_controller_args(args, controller)
+    _existing_file(args.trial, "--trial", "trial file")
+    if args.backend == "sim" and controller == "replay" and args.trial is None:
+        raise UsageError("--trial", "--controller replay needs a trial file to replay (--trial FILE.h5)")
+    if args.backend == "real":
+        if args.config is None:
+            raise UsageError("--config", "the real backend needs a config TOML with [can] interface/channel "
+                                         "(the default would be pcan on PCAN_USBBUS1) and [xela] host/port, see "
+                                         f"'Running the real hand' in the README; {EMULATOR_HINT}")
+        _existing_file(args.config, "--config", "backend config file")
+    if args.backend != "sim":
+        for flag, given in (("--object", args.object), ("--orientation", args.orientation),
+                            ("--transducer", args.transducer), ("--gui", args.gui)):
+            if given is not None and given is not False:  # (--orientation 0 is given)
+                raise UsageError(flag, f"applies to --backend sim only (the {args.backend} backend has "
+                                       "its own object and sensors)")
+    if args.object:
+        args.object = object_arg(args.object, "--object")
+    if args.transducer:
+        from twin.assets import find_config
+
+        try:
+            args.transducer = find_config("calibration", args.transducer)
+        except FileNotFoundError as exc:
+            raise UsageError("--transducer", str(exc)) from None
+    if args.video is not None and args.video.suffix.lower() != ".mp4":
+        raise UsageError("--video", f"{args.video}: expected an .mp4 file name")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    _check_run_args(args)
+    demo = None
+    if args.demo_config:
+        from twin.config import config_to_dict
+
+        demo = config_to_dict(load_demo_config_arg(args.demo_config, args.controller or "demo", "run"))
     from twin.data.trial import write_trial
 
     ticks = args.ticks
@@ -85,10 +165,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         orient = args.orientation if args.orientation is not None else SceneConfig().yaw_deg
         opts = {"backend": {"gui": bool(args.gui), "transducer": str(args.transducer or "")}, "checkpoint": args.checkpoint, "trial": args.trial,
                 "closed_loop_ratio": args.closed_loop_ratio}
-        if args.demo_config:
-            from twin.config import config_to_dict
-
-            opts["demo"] = config_to_dict(load_demo_config_arg(args.demo_config, args.controller or "demo", "run"))
+        if demo is not None:
+            opts["demo"] = demo
         trial = run_sim_trial(obj, orient, args.seed, args.controller or "demo", ticks=ticks or 630,
                               evaluate=not args.no_eval, options=opts, progress=True)
         out = args.out or DEFAULT_TRIAL_DIR / f"run_sim_{obj}_{int(orient):03d}deg_s{args.seed:04d}.h5"
@@ -100,13 +178,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         src = args.trial or _latest_sim_trial()
         if args.backend == "replay":
             if src is None:
-                print("twin run --backend replay: no trial to replay; pass --trial or run `twin run` first",
-                      file=sys.stderr)
-                return 2
+                raise UsageError("--trial", f"no trial to replay (none in {DEFAULT_TRIAL_DIR}/): pass --trial FILE.h5 "
+                                            "or run `twin run --backend sim` first")
             backend = make_backend("replay", trial=src)
         else:
             backend = make_backend("real", config=args.config)
         ctrl_name = args.controller or ("replay" if src is not None else "hold")
+        if ctrl_name == "replay" and src is None:
+            raise UsageError("--trial", f"--controller replay needs a trial file to replay (none in "
+                                        f"{DEFAULT_TRIAL_DIR}/): pass --trial FILE.h5")
         with backend:
             ctrl = make_controller(ctrl_name, backend.spec, checkpoint=args.checkpoint, trial=src,
                                    closed_loop_ratio=args.closed_loop_ratio)
@@ -125,16 +205,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 def load_demo_config_arg(path: Path, controller: str, verb: str) -> DemoConfig:
     """A ``--demo-config`` argument of ``twin {verb}`` (run, eval, collect): the DemoConfig it holds (the rest of
     the fields keep their defaults), validated; exits with one line naming the file and the field on a bad file.
-    A task carries it as ``options["demo"] = config_to_dict(...)``."""
+    A task carries it as ``options["demo"] = config_to_dict(...)``. Mistakes raise :class:`UsageError`."""
     from twin.config import ConfigError, load_config
     from twin.control.demo import DemoConfig
 
     if controller != "demo":
-        raise SystemExit(f"twin {verb}: --demo-config applies to --controller demo, not {controller!r}")
+        raise UsageError("--demo-config", f"applies to --controller demo, not {controller!r}")
+    _existing_file(path, "--demo-config", "demonstrator config file")
     try:
         return load_config(DemoConfig, path)
     except ConfigError as exc:
-        raise SystemExit(f"twin {verb}: {exc}") from exc
+        raise UsageError("--demo-config", str(exc)) from None
 
 
 def _latest_sim_trial() -> Path | None:
@@ -147,36 +228,42 @@ SHORT_OBJECT_YAW_DEG = 90.0  # short objects are trained and tested at one pose 
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    if args.controller == "replay":
+        raise UsageError("--controller", "replay has no trial file per task in eval; expected demo, hold or policy")
+    check_controller_args(args, args.controller)
+    objects = [object_arg(o, "--objects") for o in args.objects or TRAINED_OBJECTS]
     from twin.control.evaluate import EvalRecord, success_table, table_markdown, write_tables
     from twin.data.collect import TrialTask, collect, object_entry
     from twin.data.trial import read_meta
     from twin.sim.objects import load_object_spec
 
-    objects = args.objects or list(TRAINED_OBJECTS)
     opts = {"closed_loop_ratio": args.closed_loop_ratio}
     if args.checkpoint:
         opts["checkpoint"] = str(args.checkpoint)
     if args.ticks:
         opts["ticks"] = args.ticks
-    if args.demo_config:
-        from twin.config import config_to_dict, save_config
+    demo = load_demo_config_arg(args.demo_config, args.controller, "eval") if args.demo_config else None
+    if demo is not None:
+        from twin.config import config_to_dict
 
-        demo = load_demo_config_arg(args.demo_config, args.controller, "eval")
         opts["demo"] = config_to_dict(demo)
-        save_config(demo, args.out / "demo_config.toml")
     tasks = []
     long_of: dict[str, bool] = {}
     for obj in objects:
         spec = load_object_spec(obj)  # a bad name or object file: one error naming it, before any trial runs
         label, text = object_entry(obj)
         if label in long_of:
-            raise SystemExit(f"twin eval: --objects: {obj!r} gives the label {label!r} twice (rename the file)")
+            raise UsageError("--objects", f"{obj!r} gives the label {label!r} twice (rename the file)")
         long_of[label] = spec.long
         orients = args.orientations if spec.long else [SHORT_OBJECT_YAW_DEG]
         for o in orients:
             for s in range(args.seeds):
                 tasks.append(TrialTask(object=label, orientation_deg=float(o), seed=s, controller=args.controller,
                                        options=dict(opts), object_toml=text))
+    if demo is not None:
+        from twin.config import save_config
+
+        save_config(demo, args.out / "demo_config.toml")
     trial_dir = args.out / "trials"
     report = collect(tasks, trial_dir, workers=args.workers, ray_address=args.ray, progress=True)
     records = []

@@ -7,6 +7,11 @@ import json
 import sys
 from pathlib import Path
 
+from twin.cli import UsageError, number_in
+
+
+_ORIENTATION = number_in(float, 0.0, 180.0, unit="deg, the object's yaw")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect", help="run many trials (processes or Ray) into trial files, resumably",
@@ -17,17 +22,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the paper's 240-trial plan (4 objects x 60; long ones at 45/90/135 deg)")
     p.add_argument("--objects", nargs="+", metavar="NAME|FILE.toml",
                    help="shipped objects (e.g. corrugated_box sponge) or object files (objects/*.toml format)")
-    p.add_argument("--orientations", nargs="+", type=float, metavar="DEG", default=None,
-                   help="initial object orientations in deg (default 90)")
+    p.add_argument("--orientations", nargs="+", type=_ORIENTATION, metavar="DEG", default=None,
+                   help="initial object orientations, 0..180 deg (default 90)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 per object x orientation (default 1)")
-    g.add_argument("--seed-list", nargs="+", type=int, metavar="S", help="explicit seeds")
+    g.add_argument("--seeds", type=number_in(int, 1), metavar="N",
+                   help="seeds 0..N-1 per object x orientation, N >= 1 (default 1)")
+    g.add_argument("--seed-list", nargs="+", type=number_in(int, 0), metavar="S", help="explicit seeds, >= 0")
     p.add_argument("--controller", default="demo", help="controller name passed to the runner (default demo)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="runner option (value parsed as JSON if possible), repeatable; part of the file name")
     p.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
                    help="demonstrator settings (DemoConfig fields) for --controller demo")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1; 0 = in-process)")
+    p.add_argument("--workers", type=number_in(int, 0), default=1,
+                   help="local worker processes (default 1; 0 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run on Ray: 'local' (private instance), 'auto', 'HOST:PORT' or 'ray://HOST:PORT'")
     p.add_argument("--max-tasks-per-child", type=int, default=None, help=argparse.SUPPRESS)
@@ -63,10 +70,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "else leader = follower)")
     i.add_argument("--tactile-topic", default="", metavar="T",
                    help="xela SensStream / XTaxelSensorArray topic (default: /xServTopic or /x_taxel_ah)")
-    i.add_argument("--rate-hz", type=float, default=20.0, help="output clock in Hz (default 20, the paper's rate)")
+    i.add_argument("--rate-hz", type=number_in(float, 0.0, 1000.0, lo_open=True, unit="Hz"), default=20.0,
+                   help="output clock in Hz, > 0 (default 20, the paper's rate)")
     i.add_argument("--stale-gap-s", type=float, default=0.1, help=argparse.SUPPRESS)
     i.add_argument("--object", default="", metavar="NAME", help="object name stored in the trial")
-    i.add_argument("--orientation", type=float, default=float("nan"), metavar="DEG",
+    i.add_argument("--orientation", type=_ORIENTATION, default=float("nan"), metavar="DEG",
                    help="initial object orientation in deg stored in the trial")
     i.add_argument("--overwrite", action="store_true", help="replace existing trial files")
     i.add_argument("--no-progress", action="store_true")
@@ -78,7 +86,7 @@ def _parse_options(items: list[str]) -> dict:
     for it in items:
         k, sep, v = it.partition("=")
         if not sep or not k:
-            raise SystemExit(f"twin collect: --option expects KEY=VALUE, got {it!r}")
+            raise UsageError("--option", f"expected KEY=VALUE, got {it!r}")
         try:
             out[k] = json.loads(v)
         except json.JSONDecodeError:
@@ -97,15 +105,16 @@ def build_plan(args: argparse.Namespace):
         options["demo"] = config_to_dict(load_demo_config_arg(args.demo_config, args.controller, "collect"))
     if args.paper:
         if args.objects or args.orientations or args.seeds or args.seed_list:
-            raise SystemExit("twin collect: --paper fixes objects, orientations and seeds; drop those options")
+            raise UsageError("--paper", "fixes objects, orientations and seeds; drop those options")
         return paper_plan(controller=args.controller, options=options)
     if not args.objects:
-        raise SystemExit("twin collect: give --objects NAME ... or --paper")
-    from twin.sim.objects import is_object_path, load_object_spec
+        raise UsageError("--objects", "give --objects NAME|FILE.toml ... or --paper")
+    from twin.control.cli import object_arg
+    from twin.sim.objects import is_object_path
 
-    for obj in args.objects:  # a bad object file: one error naming it and the field, before any trial runs
-        if is_object_path(obj):  # (plain names are the runner's business: --runner may know others)
-            load_object_spec(obj)
+    # a bad object file: one error naming it and the field, before any trial runs
+    # (plain names are the runner's business: --runner may know others)
+    args.objects = [object_arg(o, "--objects") if is_object_path(o) else o for o in args.objects]
     seeds = args.seed_list if args.seed_list else (args.seeds if args.seeds else 1)
     return plan_tasks(args.objects, args.orientations or [90.0], seeds, controller=args.controller, options=options)
 
@@ -138,7 +147,17 @@ def run_collect(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def _check_sources(sources: list[str], flag: str) -> None:
+    """Each of ``sources`` is an existing file or folder, or a glob that matches something."""
+    import glob
+
+    for src in sources:
+        if not Path(src).exists() and not glob.glob(src):
+            raise UsageError(flag, f"{src}: no such file, folder or glob match")
+
+
 def run_export(args: argparse.Namespace) -> int:
+    _check_sources(args.sources, "TRIAL_SOURCES")
     from twin.data.lerobot import DEFAULT_TASK, ExportError, export_lerobot
     from twin.data.trial import TrialError
 
@@ -155,6 +174,7 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_import(args: argparse.Namespace) -> int:
+    _check_sources(args.rosbag, "--rosbag")
     from twin.data.rosbag import RosbagImportConfig, RosbagImportError, import_rosbags
     from twin.data.trial import read_meta
 

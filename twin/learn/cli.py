@@ -5,13 +5,16 @@ import argparse
 import json
 import sys
 
+from twin.cli import UsageError, number_in
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the ViT-LSTM / an ablation on mixed real + sim trials")
-    p.add_argument("--config", required=True, help="training/<name>.toml")
+    p.add_argument("--config", required=True,
+                   help="a training config: a shipped name (vit_lstm, lstm_only, ...; `twin configs training`) or a path")
     p.add_argument("--out", default=None, help="output directory (overrides out_dir)")
     p.add_argument("--device", default=None, help="auto | cpu | cuda[:N] (overrides optim.device)")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides optim.steps)")
+    p.add_argument("--steps", type=number_in(int, 1), default=None, help="optimiser steps, >= 1 (overrides optim.steps)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
@@ -23,33 +26,51 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plot training/validation loss curves of these twin train runs (loss_curves.png)")
     a.add_argument("--out", required=True, help="output directory for the figures")
     a.add_argument("--device", default="cpu")
-    a.add_argument("--max-attention-plots", type=int, default=12)
+    a.add_argument("--max-attention-plots", type=number_in(int, 0), default=12)
     a.set_defaults(func=_analyze)
 
 
 def _train(args: argparse.Namespace) -> int:
+    from twin.assets import find_config
     from twin.config import ConfigError
+
+    try:
+        path = find_config("training", args.config)
+    except FileNotFoundError as exc:
+        raise UsageError("--config", str(exc)) from None
     from twin.learn.train import load_train_config, train
 
     try:
-        cfg = load_train_config(args.config)
+        cfg = load_train_config(path)
     except ConfigError as exc:
-        print(f"twin train: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError("--config", str(exc)) from None
     try:
         res = train(cfg, out_dir=args.out, device=args.device, steps=args.steps, resume=args.resume,
                     progress=not args.no_progress)
     except (FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"twin train: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({"out_dir": str(res.out_dir), "last": str(res.last), "best": str(res.best), "step": res.step,
-                      "parameters": res.parameters["total"], "val": res.val}, indent=1))
+    if res.rank == 0:  # one summary per torchrun launch
+        print(json.dumps({"out_dir": str(res.out_dir), "last": str(res.last), "best": str(res.best), "step": res.step,
+                          "parameters": res.parameters["total"], "val": res.val, "best_success": res.best_success},
+                         indent=1))
     return 0
+
+
+def _check_analyze_args(args: argparse.Namespace) -> None:
+    """Attention/PCA analysis needs a checkpoint and trials: UsageError naming the missing one."""
+    if not args.checkpoint:
+        raise UsageError("--checkpoint", "needs a checkpoint (a .pt from `twin train`) and trial files, "
+                                         "or --curves RUN_DIR...")
+    if not args.trials:
+        raise UsageError("TRIALS", "needs trial files, folders or globs to analyse with --checkpoint")
 
 
 def _analyze(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    if not args.curves:
+        _check_analyze_args(args)
     from twin.learn.analysis import analyze, plot_loss_curves
 
     if args.curves:
@@ -59,9 +80,7 @@ def _analyze(args: argparse.Namespace) -> int:
                           for name, c in curves.items()}, indent=1))
         if not args.checkpoint:
             return 0
-    if not args.checkpoint or not args.trials:
-        print("twin analyze: needs --checkpoint and trial files (or --curves RUN_DIR...)", file=sys.stderr)
-        return 2
+    _check_analyze_args(args)
     try:
         s = analyze(args.checkpoint, args.trials, args.out, device=args.device,
                     max_attention_plots=args.max_attention_plots)

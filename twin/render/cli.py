@@ -11,6 +11,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from twin.cli import UsageError, number_in
+
 
 def _camera(text: str):
     from twin.render.config import CameraConfig
@@ -34,10 +36,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("trial", type=Path, help="trial file (.h5)")
     p.add_argument("-o", "--out", type=Path, default=None, help="output .mp4 (default: next to the trial)")
     p.add_argument("--config", type=Path, default=None, help="RenderConfig TOML")
-    p.add_argument("--width", type=int, default=None, help="frame width px (default 640)")
-    p.add_argument("--height", type=int, default=None, help="frame height px (default 480)")
-    p.add_argument("--fps", type=float, default=None, help="playback rate (default: the trial's 20 Hz)")
-    p.add_argument("--workers", type=int, default=None, help="render processes (default 1)")
+    p.add_argument("--width", type=number_in(int, 64, 7680, unit="px, even"), default=None,
+                   help="frame width px, even, >= 64 (default 640)")
+    p.add_argument("--height", type=number_in(int, 64, 4320, unit="px, even"), default=None,
+                   help="frame height px, even, >= 64 (default 480)")
+    p.add_argument("--fps", type=number_in(float, 0.0, 1000.0, unit="frames/s; 0 = the trial's rate"), default=None,
+                   help="playback rate (default: the trial's 20 Hz)")
+    p.add_argument("--workers", type=number_in(int, 1), default=None, help="render processes, >= 1 (default 1)")
     p.add_argument("--camera", type=_camera, action="append", default=None, metavar="DIST,YAW,PITCH[,TX,TY,TZ]",
                    help="a camera (m, deg, deg[, target m]); repeat to tile several views")
     p.add_argument("--egl", action="store_true", help="try the EGL renderer plugin (falls back to CPU)")
@@ -45,8 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-glyphs", action="store_true", help="no pressed-taxel dots on the 3-D hand")
     p.add_argument("--no-shadows", action="store_true", help="no shadows (faster)")
     p.add_argument("--baseline", choices=["first", "min"], default=None, help="taxel zero (default: first tick)")
-    p.add_argument("--force-max", type=float, default=None, metavar="N", help="top of the colour scale (N)")
-    p.add_argument("--crf", type=int, default=None, help="x264 quality 0..51 (default 20)")
+    p.add_argument("--force-max", type=number_in(float, 0.0, lo_open=True, unit="N"), default=None, metavar="N",
+                   help="top of the colour scale (N)")
+    p.add_argument("--crf", type=number_in(int, 0, 51), default=None, help="x264 quality 0..51 (default 20)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run)
@@ -91,16 +97,22 @@ def run(args: argparse.Namespace) -> int:
     from twin.config import ConfigError
     from twin.data.trial import TrialError
     from twin.render.core import render_trial
-    from twin.render.scene import stdout_to_stderr
+    from twin.stdio import redirect_fd
 
+    if not args.trial.is_file():
+        raise UsageError("TRIAL", f"{args.trial}: no such trial file (the main job writes trials/run_sim_*.h5)")
     out = args.out or args.trial.with_suffix(".mp4")
+    if out.suffix.lower() != ".mp4":
+        raise UsageError("--out", f"{out}: expected an .mp4 file name")
+    for flag, v in (("--width", args.width), ("--height", args.height)):
+        if v is not None and v % 2:
+            raise UsageError(flag, f"expected an even number of pixels (H.264 yuv420p), got {v}")
     try:
         cfg = build_config(args)
     except (ConfigError, ValueError) as exc:
-        print(f"twin render: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError("--config" if args.config else "options", str(exc)) from None
     try:
-        with warnings.catch_warnings(), stdout_to_stderr():  # stdout: only our summary / JSON
+        with warnings.catch_warnings(), redirect_fd(1, 2):  # stdout: only our summary / JSON
             warnings.simplefilter("ignore", RuntimeWarning)  # listed from the report below
             rep = render_trial(args.trial, out, cfg)
     except TrialError as exc:

@@ -76,12 +76,12 @@ def _worker_init(trial, config: RenderConfig) -> None:
     import warnings as _w
 
     from twin.render.frames import FrameRenderer
+    from twin.stdio import redirect_fd
 
-    try:  # a worker has nothing to say on stdout: C-level output (pybullet, EGL) goes to stderr
-        sys.stdout.flush()
-        os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
-    except (OSError, ValueError, AttributeError):
-        pass
+    # a worker has nothing to say on stdout: C-level output (pybullet, EGL) goes to stderr for its lifetime
+    _WORKER["stdout"] = redirect = redirect_fd(1, 2)  # kept referenced: held until the worker exits
+    redirect.__enter__()
+
     _w.simplefilter("ignore", RuntimeWarning)  # reported once by the parent
     hand, _ = _hand_for(trial)
     _WORKER["r"] = FrameRenderer(trial, hand, config)

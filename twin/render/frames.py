@@ -82,12 +82,61 @@ def _put(img, text, org, scale=0.38, colour=TEXT_RGB):
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
-def _fit(text: str, width_px: int, scale: float) -> str:
+def text_width_px(text: str, scale: float) -> int:
+    """Width in pixels of ``text`` drawn by :func:`_put` at ``scale``."""
     import cv2
 
-    while text and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width_px:
+    return int(cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0])
+
+
+def _fit(text: str, width_px: int, scale: float) -> str:
+    while text and text_width_px(text, scale) > width_px:
         text = text[:-2] + "~" if len(text) > 2 else ""
     return text
+
+
+def wrap_text(text: str, width_px: int, scale: float, indent: str = "  ") -> list[str]:
+    """``text`` broken at spaces into lines no wider than ``width_px`` (continuation lines indented);
+    a single word too wide for a line is shortened with ``~``."""
+    lines: list[str] = []
+    cur = ""
+    for word in text.split():
+        trial = f"{cur} {word}" if cur else (indent + word if lines else word)
+        if cur and text_width_px(trial, scale) > width_px:
+            lines.append(_fit(cur, width_px, scale))
+            cur = indent + word
+        else:
+            cur = trial
+    if cur or not lines:
+        lines.append(_fit(cur, width_px, scale))
+    return lines
+
+
+_SHOWN_OR_DETAIL = ("success", "aligned", "held", "axis_error_deg", "long_object", "object_shift_m",
+                    "object_palm_distance_m", "table_moved_m")
+
+
+def status_lines(trial, t: int) -> list[str]:
+    """The text panel of tick ``t``: time, tick, object, orientation and the success verdict with the
+    criteria's results (aligned, held, axis error); nested details (the criteria themselves) are left
+    to the trial file."""
+    meta = trial.meta
+    ori = "-" if not np.isfinite(meta.orientation_deg) else f"{meta.orientation_deg:g} deg"
+    lines = [f"t = {float(trial.time_s[t]):7.3f} s", f"tick {t + 1}/{trial.n_ticks}  ({meta.domain})",
+             f"object: {meta.object or '-'}", f"orientation: {ori}"]
+    succ = meta.success or {}
+    if "success" in succ:
+        lines.append(f"success: {_flag(succ['success'])}")
+    details = [f"{k} {_flag(succ[k])}" for k in ("aligned", "held") if k in succ]
+    if "axis_error_deg" in succ:
+        details.append(f"axis error {_flag(succ['axis_error_deg'])} deg")
+    details += [f"{k}={_flag(v)}" for k, v in sorted(succ.items())  # flags of other evaluators
+                if k not in _SHOWN_OR_DETAIL and not isinstance(v, dict)]
+    if details:
+        lines.append(", ".join(details))
+    if not succ:
+        lines.append("success: -")
+    return lines
 
 
 class FrameRenderer:
@@ -182,15 +231,17 @@ class FrameRenderer:
 
     def _draw_text(self, img: np.ndarray, t: int) -> None:
         x, y, w, h = self.layout.text
-        tr, meta = self.trial, self.trial.meta
-        T = tr.n_ticks
-        ori = "-" if not np.isfinite(meta.orientation_deg) else f"{meta.orientation_deg:g} deg"
-        succ = ", ".join(f"{k}={_flag(v)}" for k, v in sorted(meta.success.items())) or "-"
-        lines = [f"t = {float(tr.time_s[t]):7.3f} s", f"tick {t + 1}/{T}  ({meta.domain})",
-                 f"object: {meta.object or '-'}", f"orientation: {ori}", f"success: {succ}"]
-        step = max(12, (h - 8) // len(lines))
+        scale = 0.38
+        wrapped = [wrap_text(line, w - 12, scale) for line in status_lines(self.trial, t)]
+        room = max(1, (h - 8) // 10)
+        for drop in (1, 3, 2, 0):  # a small panel drops tick, orientation, object, time; the verdict stays
+            if sum(map(len, wrapped)) <= room:
+                break
+            wrapped[drop] = []
+        lines = [part for parts in wrapped for part in parts][:room]
+        step = max(10, min(22, (h - 8) // len(lines)))
         for i, line in enumerate(lines):
-            _put(img, _fit(line, w - 10, 0.38), (x + 6, y + 14 + i * step), 0.38)
+            _put(img, line, (x + 6, y + 14 + i * step), scale)
 
 
 def _flag(v) -> str:

@@ -19,16 +19,14 @@ Placement (what the trial's ``meta.params`` says, else documented defaults):
 """
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import sys
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from twin.render.config import CameraConfig
+from twin.stdio import import_pybullet, redirect_fd
 
 # hand_mount(WorldConfig()): palm down (palm +x = world -z, fingers along +x), pitched 5 deg
 DEFAULT_HAND_POS_M = (0.03792990985, 0.0, 0.119750319955)
@@ -160,39 +158,6 @@ def load_object_visual(name: str, object_toml: str = "") -> tuple[Any, str | Non
         return None, f"object spec {name!r} not loaded ({type(exc).__name__}: {exc}); drawing a neutral shape"
 
 
-@contextlib.contextmanager
-def stdout_to_stderr():
-    """Send C-level writes to fd 1 (pybullet's banner, the EGL plugin's log) to stderr meanwhile,
-    so ``twin render --json`` keeps stdout clean."""
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # pytest capture etc.: nothing to protect
-        yield
-        return
-    import ctypes
-
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    try:
-        os.dup2(sys.stderr.fileno(), fd)
-        yield
-    finally:
-        try:
-            ctypes.CDLL(None).fflush(None)
-        except (OSError, AttributeError):
-            pass
-        os.dup2(saved, fd)
-        os.close(saved)
-
-
-def import_pybullet():
-    """``import pybullet`` with its build-time banner on stderr."""
-    if "pybullet" not in sys.modules:
-        with stdout_to_stderr():
-            import pybullet  # noqa: F401
-    return sys.modules["pybullet"]
-
-
 class Scene:
     """The hand (+ table + object) of one trial in its own DIRECT client; ``set_tick`` then ``render``."""
 
@@ -239,7 +204,7 @@ class Scene:
             egl = pkgutil.get_loader("eglRenderer")
             plugin = -1
             if egl is not None:
-                with stdout_to_stderr():
+                with redirect_fd(1, 2):  # C writes to stdout (plugin logs) -> stderr
                     plugin = p.loadPlugin(egl.get_filename(), "_eglRendererPlugin", physicsClientId=self.cid)
             if plugin < 0:
                 raise RuntimeError("eglRenderer plugin did not load")
@@ -382,7 +347,7 @@ class Scene:
 
     def close(self) -> None:
         try:
-            with stdout_to_stderr():
+            with redirect_fd(1, 2):  # C writes to stdout (plugin logs) -> stderr
                 self.p.disconnect(physicsClientId=self.cid)
         except Exception:  # noqa: BLE001 - already gone
             pass

@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import sys
 from pathlib import Path
+
+from twin.cli import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,15 +18,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loaded", nargs="*", default=None,
                    help="loaded xela frames with 'calibrated' forces (server calibration=on) to fit sensitivity")
     p.add_argument("--out", type=Path, default=Path("calibration"), help="output directory")
-    p.add_argument("--base", type=Path, default=None, help="transducer TOML to start from (default: uskin_default)")
+    p.add_argument("--base", default=None,
+                   help="transducer TOML to start from: a path or a shipped name (default: uskin_default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Mistakes visible before any file is read: UsageError naming the flag."""
+    from twin.assets import find_config
+
+    if not args.name or Path(args.name).name != args.name or args.name.startswith("."):
+        raise UsageError("--name", f"expected a plain file stem such as 'my_hand', got {args.name!r}")
+    for flag, paths in (("--rest", args.rest), ("--loaded", args.loaded or [])):
+        for p in paths:
+            if not Path(p).exists() and not glob.glob(str(p)):
+                raise UsageError(flag, f"{p}: no such file, folder or glob match")
+    if args.base is not None:
+        try:
+            args.base = find_config("calibration", args.base)
+        except FileNotFoundError as exc:
+            raise UsageError("--base", str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
     from twin.tactile.calibrate import calibrate
     from twin.tactile.transducer import CalibrationError
 
+    _check_args(args)
     try:
         rep = calibrate(args.name, args.rest, args.out, loaded=args.loaded, base=args.base)
     except (CalibrationError, FileNotFoundError) as exc:
