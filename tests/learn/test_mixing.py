@@ -67,3 +67,27 @@ def test_collate_pads_without_repeating(trial_dirs, hand):
     assert batch.lengths.tolist() == [40, 25]
     assert batch.mask[1, :25].all() and not batch.mask[1, 25:].any()
     assert np.all(batch.joint[1, 25:] == 0) and np.all(batch.tactile[1, 25:] == 0)
+
+
+def test_failed_demonstrations_are_left_out_of_training_unless_kept(tmp_path, hand):
+    from twin.data.trial import write_trial
+    from twin.learn.synthetic import synthetic_trial
+
+    for k, ok in enumerate([True, True, False, True, False, None]):  # None: never evaluated (real)
+        tr = synthetic_trial(hand, n_ticks=20, object="box", seed=k)
+        if ok is not None:
+            tr.meta.success = {"success": ok, "aligned": ok, "held": ok}
+        write_trial(tr, tmp_path / "mix" / f"t{k}.h5")
+    cfg = DataConfig(sources=[SourceConfig(path=str(tmp_path / "mix"))], val_fraction=0.0)
+    ds = load_mixed(cfg, hand, progress=False)
+    assert sorted(s.path.rsplit("/", 1)[-1] for s in ds.train[0]) == ["t0.h5", "t1.h5", "t3.h5", "t5.h5"]
+    assert ds.summary()[0]["failed_dropped"] == 2
+    cfg.sources[0].failures = "keep"
+    assert load_mixed(cfg, hand, progress=False).train_sizes == [6]
+    for k in (0, 1, 3, 5):
+        (tmp_path / "mix" / f"t{k}.h5").unlink()
+    cfg.sources[0].failures = "drop"
+    with pytest.raises(ValueError, match=r"sources\[0\].*all 2 trials.*failed"):
+        load_mixed(cfg, hand, progress=False)
+    with pytest.raises(ValueError, match="failures"):
+        SourceConfig(path="x", failures="some").validate()

@@ -34,12 +34,18 @@ class SourceConfig:
     path: str = ""
     weight: float = 1.0
     name: str = ""  # label in logs (default: the path)
+    # trials the evaluator marked failed (meta.success["success"] false): "drop" them (imitation learns
+    # from demonstrations that did the task) or "keep" them; never-evaluated trials (real recordings)
+    # are always kept
+    failures: str = "drop"
 
     def validate(self) -> None:
         if not self.path:
             raise ValueError("field 'path' is required")
         if self.weight < 0:
             raise ValueError(f"field 'weight' must be >= 0, got {self.weight}")
+        if self.failures not in ("drop", "keep"):
+            raise ValueError(f"field 'failures' must be 'drop' or 'keep', got {self.failures!r}")
 
 
 @dataclass
@@ -68,6 +74,15 @@ def find_trial_files(path: str | Path) -> list[Path]:
         return find_trials(path)
     except FileNotFoundError:
         return []
+
+
+def drop_failures(paths: Sequence[Path]) -> tuple[list[Path], int]:
+    """The trials of ``paths`` that were not evaluated as failed, and how many were dropped."""
+    from twin.data.dataset import TrialIndex
+
+    index = TrialIndex.build(list(paths), verify=False)
+    kept = index.filter(where=lambda r: r.success is not False).paths
+    return kept, len(index) - len(kept)
 
 
 def split_train_val(paths: Sequence[Path], val_fraction: float, seed: int) -> tuple[list[Path], list[Path]]:
@@ -176,6 +191,7 @@ class MixedDataset:
     sources: list[SourceConfig]
     train: list[list[TrialSequence]]
     val: list[list[TrialSequence]]
+    dropped_failures: list[int] = field(default_factory=list)  # per source: failed trials left out
 
     @property
     def train_sizes(self) -> list[int]:
@@ -197,9 +213,10 @@ class MixedDataset:
 
     def summary(self) -> list[dict]:
         probs = normalized_weights(self.weights, self.train_sizes)
+        dropped = self.dropped_failures or [0] * len(self.sources)
         return [{"source": s.name or s.path, "weight": s.weight, "share": round(float(p), 4),
-                 "train": len(tr), "val": len(va), "domains": sorted({q.domain for q in tr + va})}
-                for s, p, tr, va in zip(self.sources, probs, self.train, self.val)]
+                 "train": len(tr), "val": len(va), "failed_dropped": n, "domains": sorted({q.domain for q in tr + va})}
+                for s, p, tr, va, n in zip(self.sources, probs, self.train, self.val, dropped)]
 
 
 def load_mixed(cfg: DataConfig, spec, progress: bool = True) -> MixedDataset:
@@ -209,10 +226,18 @@ def load_mixed(cfg: DataConfig, spec, progress: bool = True) -> MixedDataset:
     if not cfg.sources:
         raise ValueError("data.sources: no sources configured")
     plan = []
+    dropped: list[int] = []
     for i, src in enumerate(cfg.sources):
         files = find_trial_files(src.path)
         if not files:
             raise FileNotFoundError(f"data.sources[{i}].path: no trial files match {src.path!r}")
+        n_failed = 0
+        if src.failures == "drop":
+            files, n_failed = drop_failures(files)
+            if not files:
+                raise ValueError(f"data.sources[{i}]: all {n_failed} trials of {src.path!r} failed; "
+                                 "set failures = \"keep\" to train on them")
+        dropped.append(n_failed)
         tr, va = split_train_val(files, cfg.val_fraction, cfg.split_seed)
         if src.weight == 0:
             tr = []
@@ -231,6 +256,6 @@ def load_mixed(cfg: DataConfig, spec, progress: bool = True) -> MixedDataset:
         train.append(lists[0])
         val.append(lists[1])
     bar.close()
-    ds = MixedDataset(list(cfg.sources), train, val)
+    ds = MixedDataset(list(cfg.sources), train, val, dropped_failures=dropped)
     normalized_weights(ds.weights, ds.train_sizes)  # raises if nothing to train on
     return ds
