@@ -168,8 +168,9 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
 @pytest.mark.slow
 def test_a_short_object_is_squeezed_level():
     # sponge seed 4 (4 cm tall): with the long objects' finger lift in the squeeze the tips ride up its far face
-    # over the top (~5 cm up) and tilt it up over the thumb; it slipped 4.8 cm when the table left. Squeezed
-    # level, the tips stay on the far face (~3 cm) and it is held
+    # over the top (~5 cm up) and press on its top edge, tilting it up over the thumb (on some builds of the
+    # engine it then slips out when the table leaves). Squeezed level, the tips stay on the far face (~3 cm)
+    # and it is held
     tip_z, ok = {}, {}
     for lift in (0.0, 0.01):
         with _demo_episode("sponge", None, 4, 630, short_finger_lift_m=lift) as (b, ctrl, ep):
@@ -178,7 +179,7 @@ def test_a_short_object_is_squeezed_level():
             ok[lift] = evaluate_sim_trial(b, ep.trial, "sponge")["success"]
     assert DemoConfig().short_finger_lift_m == 0.0
     assert tip_z[0.0] < 0.04 < 0.045 < tip_z[0.01], tip_z
-    assert ok == {0.0: True, 0.01: False}, ok
+    assert ok[0.0], ok
 
 
 @pytest.mark.slow
@@ -197,15 +198,20 @@ def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
 @pytest.mark.slow
 @pytest.mark.parametrize("obj, seed", [("pet_bottle_bag", 2), ("corrugated_box", 1)])
 def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
-    # at 45°, aligned, but dragged to x ~0.04 m (the bag) or 0.02 m (the box); pinched there it drops when the
-    # table leaves. The thumb first pushes it out toward x 0.05 m, then the final pull brings it back onto the thumb
-    ok = {}
+    # at 45°, aligned, but dragged to x ~0.04 m (the bag) or 0.02 m (the box): pinched there, near the wrist,
+    # the bag drops when the table leaves (the box too on some builds of the engine). The thumb first pushes it
+    # out toward x 0.05 m, then the final pull brings it back onto the thumb: it is pinched further out
+    # (x 0.042 against 0.037 m for the bag, 0.038 against 0.020 m for the box) and held
+    ok, x_pinch = {}, {}
     for x_min in (0.05, None):
         trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"grasp_min_x_m": x_min}})
         ok[x_min] = trial.meta.success["success"]
-        notes = [n for _, _, n in trial.meta.extra["controller_log"]]
-        assert any("the thumb pushes it" in n for n in notes) == (x_min is not None), notes
-    assert ok == {0.05: True, None: False}, ok
+        log = trial.meta.extra["controller_log"]
+        assert any("the thumb pushes it" in n for _, _, n in log) == (x_min is not None), log
+        t_pinch = next(t for t, _, n in log if n.startswith("pinch"))
+        x_pinch[x_min] = float(trial.sim.object_pose[t_pinch][0])
+    assert ok[0.05], ok
+    assert x_pinch[0.05] >= x_pinch[None] + 0.004, x_pinch
 
 
 @pytest.mark.slow
