@@ -11,6 +11,7 @@ import struct
 import threading
 import time
 import uuid
+from contextlib import contextmanager
 
 import can
 import numpy as np
@@ -25,32 +26,44 @@ pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests
 COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (facts)
 
 
-def _rig(hand, lockstep: bool):
+@contextmanager
+def _rig(hand, lockstep: bool, watchdog_s: float = 0.1):
+    """(emulated hand, driver, sniffer) on a fresh virtual channel; closed afterwards."""
     ch = f"can-{uuid.uuid4().hex[:8]}"
     rec = BusRecorder(ch)
     emu = AllegroEmulator(ch, spec=hand, lockstep=lockstep).start()
-    drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=0.1).open()
-    return emu, drv, rec
+    drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=watchdog_s).open()
+    try:
+        yield emu, drv, rec
+    finally:
+        drv.close()
+        emu.stop()
+        rec.close()
 
 
 @pytest.fixture
 def rig(hand):
     """Driver, emulated hand in lockstep (its motion does not depend on the load) and a sniffer."""
-    emu, drv, rec = r = _rig(hand, lockstep=True)
-    yield r
-    drv.close()
-    emu.stop()
-    rec.close()
+    with _rig(hand, lockstep=True) as r:
+        yield r
 
 
 @pytest.fixture
 def wall_rig(hand):
     """As ``rig`` with the emulated hand on the wall clock, for the watchdog's timing."""
-    emu, drv, rec = r = _rig(hand, lockstep=False)
-    yield r
-    drv.close()
-    emu.stop()
-    rec.close()
+    with _rig(hand, lockstep=False) as r:
+        yield r
+
+
+@pytest.fixture
+def pd_rig(hand):
+    """As ``rig``, PD holding the pose it found, with a watchdog that scheduled late hosts do not trip."""
+    with _rig(hand, lockstep=True, watchdog_s=0.5) as (emu, drv, rec):
+        drv.servo_on()
+        drv.set_periodic_read(3)
+        st = drv.wait_for_state(2.0)
+        drv.enable_pd(st.q_rad)
+        yield emu, drv, st
 
 
 def test_servo_periodic_read_and_positions_decode_to_emulated_angles(rig, hand):
@@ -167,70 +180,54 @@ def test_open_failure_is_a_clear_hardware_fault(hand):
 
 
 @pytest.mark.parametrize("limit", ["upper", "lower"])
-def test_a_target_on_a_joint_limit_holds_the_hand_within_it(hand, limit):
+def test_a_target_on_a_joint_limit_holds_the_hand_within_it(pd_rig, hand, limit):
     """The PD loop holds each joint at its target, not 1 % beyond it: with the SDK filter's DC gain
     of 0.99 the hand rested at q_des / 0.99, 17 mrad past a 1.72 rad limit. Then a late host PD loop,
     scheduled on the emulated hand's clock (three 20 Hz ticks in which the hand keeps its last
     torque), does not move a settled joint. Lockstep: the result does not depend on the load."""
-    ch = f"can-{uuid.uuid4().hex[:8]}"
-    emu = AllegroEmulator(ch, spec=hand, lockstep=True).start()
-    drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=0.5).open()
-    try:
-        drv.servo_on()
-        drv.set_periodic_read(3)
-        st = drv.wait_for_state(2.0)
-        drv.enable_pd(st.q_rad)
-        q_lim = hand.upper_rad if limit == "upper" else hand.lower_rad
-        sign = 1.0 if limit == "upper" else -1.0
-        drv.set_target(q_lim)
-        t0 = emu.time_s
-        assert wait_until(lambda: emu.time_s > t0 + 1.5, 60.0)  # 1.5 s on the hand's clock
-        # at rest within 0.5 mrad of the limit (PWM dead band 0.5 / kp = 0.13 mrad, a count 0.09 mrad)
-        assert np.abs(emu.q_rad - q_lim).max() < 5e-4, emu.q_rad - q_lim
-        assert np.abs(emu.dq_rad_s).max() < 0.01
-        # on its way there (a step of the target, torques saturated) no joint went past the limit by
-        # more than the filtered PD's overshoot (2.4 mrad)
-        q_sent = np.array([q for _, q, _ in list(emu.sent_sets)])
-        assert (sign * (q_sent - q_lim)).max() < 0.004
-        n0 = len(emu.sent_sets)
-        t1 = emu.time_s
-        emu.hold_torque(3 * 20)  # 60 stream periods = 0.18 s without a PD cycle reaching the hand
-        assert wait_until(lambda: emu.time_s > t1 + 0.5, 60.0)
-        q_after = np.array([q for _, q, _ in list(emu.sent_sets)[n0:]])
-        assert len(q_after) > 100 and drv.fault is None
-        # the held torque is the dead band's one PWM count (0.8 mNm) at most: on the frictionless
-        # emulated joint that drifts 2.4 mrad in 0.18 s, and the PD loop brings it back
-        assert (sign * (q_after - q_lim)).max() < 0.004
-        assert np.abs(q_after[-1] - q_lim).max() < 5e-4
-    finally:
-        drv.close()
-        emu.stop()
+    emu, drv, _ = pd_rig
+    q_lim = hand.upper_rad if limit == "upper" else hand.lower_rad
+    sign = 1.0 if limit == "upper" else -1.0
+    drv.set_target(q_lim)
+    t0 = emu.time_s
+    assert wait_until(lambda: emu.time_s > t0 + 1.5, 60.0)  # 1.5 s on the hand's clock
+    # at rest within 0.5 mrad of the limit (PWM dead band 0.5 / kp = 0.13 mrad, a count 0.09 mrad)
+    assert np.abs(emu.q_rad - q_lim).max() < 5e-4, emu.q_rad - q_lim
+    assert np.abs(emu.dq_rad_s).max() < 0.01
+    # on its way there (a step of the target, torques saturated) no joint went past the limit by
+    # more than the filtered PD's overshoot (2.4 mrad)
+    q_sent = np.array([q for _, q, _ in list(emu.sent_sets)])
+    assert (sign * (q_sent - q_lim)).max() < 0.004
+    n0 = len(emu.sent_sets)
+    t1 = emu.time_s
+    emu.hold_torque(3 * 20)  # 60 stream periods = 0.18 s without a PD cycle reaching the hand
+    assert wait_until(lambda: emu.time_s > t1 + 0.5, 60.0)
+    q_after = np.array([q for _, q, _ in list(emu.sent_sets)[n0:]])
+    assert len(q_after) > 100 and drv.fault is None
+    # the held torque is the dead band's one PWM count (0.8 mNm) at most: on the frictionless
+    # emulated joint that drifts 2.4 mrad in 0.18 s, and the PD loop brings it back
+    assert (sign * (q_after - q_lim)).max() < 0.004
+    assert np.abs(q_after[-1] - q_lim).max() < 5e-4
 
 
-def test_a_late_host_keeps_the_last_torque_on_the_emulated_hand(hand):
-    """The scheduled late host of the test above does reach the hand: while the torque is held the
-    joint accelerates (the PD loop is not there to brake it) and it overshoots a moving target."""
-    ch = f"can-{uuid.uuid4().hex[:8]}"
-    emu = AllegroEmulator(ch, spec=hand, lockstep=True).start()
-    drv = AllegroCAN(hand, interface="virtual", channel=ch, watchdog_s=0.5).open()
-    try:
-        drv.servo_on()
-        drv.set_periodic_read(3)
-        st = drv.wait_for_state(2.0)
-        drv.enable_pd(st.q_rad)
-        target = st.q_rad.copy()
-        target[1] = st.q_rad[1] + 0.3
-        drv.set_target(target)
-        t0 = emu.time_s
-        assert wait_until(lambda: emu.time_s > t0 + 0.02, 30.0)  # accelerating toward the target
-        tau_held = emu.torque_Nm[1]
-        emu.hold_torque(40)
-        assert wait_until(lambda: emu.time_s > t0 + 1.0, 60.0)
-        taus = [e.time_s for e in emu.torque_events()]
-        assert taus and tau_held > 0
-        q1 = np.array([q[1] for _, q, _ in list(emu.sent_sets)])
-        assert q1.max() > target[1] + 0.02  # held torque carried it past (on time: no overshoot)
-        assert abs(emu.q_rad[1] - target[1]) < 0.005  # and the PD loop brought it back
-    finally:
-        drv.close()
-        emu.stop()
+@pytest.mark.parametrize("late_periods", [0, 40])
+def test_a_late_host_keeps_the_last_torque_on_the_emulated_hand(pd_rig, late_periods):
+    """The scheduled late host of the test above does reach the hand: a step of 0.3 rad on the index
+    flexion, on time, settles without overshoot; with the torque of the accelerating joint held for
+    40 stream periods (0.12 s, the PD loop not there to brake it) the joint swings far past the target
+    (0.95 rad seen), and the PD loop brings it back once it runs again."""
+    emu, drv, st = pd_rig
+    target = st.q_rad.copy()
+    target[1] = st.q_rad[1] + 0.3
+    drv.set_target(target)
+    t0 = emu.time_s
+    assert wait_until(lambda: emu.time_s > t0 + 0.02, 30.0)  # accelerating toward the target
+    assert emu.torque_Nm[1] > 0
+    emu.hold_torque(late_periods)
+    assert wait_until(lambda: emu.time_s > t0 + 1.0, 60.0)
+    overshoot = max(q[1] for _, q, _ in list(emu.sent_sets)) - target[1]
+    if late_periods:
+        assert overshoot > 0.1, overshoot
+    else:
+        assert overshoot < 0.001, overshoot
+    assert abs(emu.q_rad[1] - target[1]) < 0.005
