@@ -1,4 +1,4 @@
-"""Shared fixtures: the hand, and the reference data in ../shared/real (read-only)."""
+"""Shared fixtures: the hand, and the reference data folder (its ``real/`` recordings, read-only)."""
 from __future__ import annotations
 
 import os
@@ -22,7 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_dir() -> Path:
-    """../shared next to the checkout (CI lays a copy beside the clone); TWIN_SHARED overrides."""
+    """The reference data folder: ``$TWIN_SHARED``, else (a test-time convention) a folder named
+    ``shared`` beside the checkout (CI lays a copy there) or beside its parent folder."""
     env = os.environ.get("TWIN_SHARED")
     cands = [Path(env)] if env else []
     cands += [REPO.parent / "shared", REPO.parent.parent / "shared"]

@@ -1,8 +1,8 @@
 """AllegroCAN against the emulated firmware on a real python-can virtual bus (no mocks).
 
 A third bus on the same channel (`BusRecorder`) sees every frame, as a CAN sniffer would; the
-test decodes those frames itself (struct, facts §2) and compares them with what the driver says
-it computed.
+test decodes those frames itself (struct, the Allegro v4 CAN protocol of the SDK's
+AllegroHandDrv.cpp) and compares them with what the driver says it computed.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from twin.backends.emulators import AllegroEmulator
 
 pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests/conftest.py
 
-COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (facts)
+COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (Allegro SDK, AllegroHandDrv.cpp)
 
 
 @contextmanager

@@ -1,4 +1,5 @@
-"""Allegro v4 CAN protocol: pure encode/decode, PD law and joint filter (facts §2)."""
+"""Allegro v4 CAN protocol: pure encode/decode, PD law and joint filter (Allegro SDK:
+AllegroHandDrv.cpp, allegro_node.cpp)."""
 from __future__ import annotations
 
 import math

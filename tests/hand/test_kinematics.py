@@ -1,4 +1,4 @@
-"""The URDF against the published Allegro v4 joint table (facts §1), computed here independently."""
+"""The URDF against the published Allegro v4 joint table (allegro_hand_ros_v4 URDF), computed here independently."""
 from __future__ import annotations
 
 import numpy as np

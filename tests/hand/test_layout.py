@@ -1,4 +1,4 @@
-"""Taxel layout, token map and converters against the real data in ../shared/real."""
+"""Taxel layout, token map and converters against the real data in the reference data folder ($TWIN_SHARED/real)."""
 from __future__ import annotations
 
 import json

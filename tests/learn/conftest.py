@@ -1,4 +1,4 @@
-"""Fixtures for twin.learn: synthetic trial sets on disk and one tiny trained checkpoint (session-wide)."""
+"""Fixtures for twin.learn: synthetic trial sets on disk and one tiny trained checkpoint (built once per test run)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,6 +1,7 @@
 """Allegro Hand v4 over CAN: the wire protocol as pure functions, and the host PD driver.
 
-Protocol (facts §2, CAN protocol v4; 1 Mbit/s, 11-bit ids, little-endian payloads):
+Protocol (the Allegro Hand v4 CAN protocol as the Allegro SDK implements it: allegro_hand_ros_v4
+``candrv/candef.h`` and ``AllegroHandDrv.cpp``; 1 Mbit/s, 11-bit ids, little-endian payloads):
 
 * wire id = ``(msg_id << 2) | device_id``; on receive ``msg_id = (id & ~3) >> 2``.
 * ``0x40`` / ``0x41`` servo on / off (host -> hand, no payload).

@@ -5,9 +5,10 @@
   honours set-periodic-read by streaming the 4 position frames at that period, and integrates the
   torques it receives into a per-joint model ``I*ddq = tau + tau_ext - b*dq`` with hard joint limits.
 * :class:`XelaServerEmulator` -- a loopback xela_server (``ws://127.0.0.1:<port>``, port 0 picks a
-  free one) that sends the Welcome message and then streams frames at 83 Hz: the real capture in
-  ``shared/real`` or any given (368, 3) / (T, 368, 3) counts. It can pause, go stale, inject
-  malformed frames, drop its clients and stop mid-episode.
+  free one) that sends the Welcome message and then streams frames at 83 Hz: the real capture
+  ``real/XR23AHRCPP_frame.json`` in the reference data folder ``$TWIN_SHARED``, or any given
+  (368, 3) / (T, 368, 3) counts. It can pause, go stale, inject malformed frames, drop its clients
+  and stop mid-episode.
 
 Usage::
 
@@ -351,17 +352,13 @@ class AllegroEmulator:
 
 # ============================================================================ xela_server
 def default_frame_path() -> Path | None:
-    """The real right-hand capture ``shared/real/XR23AHRCPP_frame.json`` ($TWIN_SHARED or ../shared)."""
-    repo = Path(__file__).resolve().parents[2]
-    cands = []
-    if os.environ.get("TWIN_SHARED"):
-        cands.append(Path(os.environ["TWIN_SHARED"]))
-    cands += [repo.parent / "shared", repo.parent.parent / "shared"]
-    for c in cands:
-        p = c / "real" / "XR23AHRCPP_frame.json"
-        if p.is_file():
-            return p
-    return None
+    """The real right-hand capture ``$TWIN_SHARED/real/XR23AHRCPP_frame.json``; None when the
+    ``TWIN_SHARED`` environment variable is unset or the file is not there."""
+    env = os.environ.get("TWIN_SHARED")
+    if not env:
+        return None
+    p = Path(env) / "real" / "XR23AHRCPP_frame.json"
+    return p if p.is_file() else None
 
 
 def rest_counts() -> np.ndarray:
@@ -385,8 +382,9 @@ MALFORMED = {
 class XelaServerEmulator:
     """Loopback xela_server: Welcome, then frames at ``rate_hz`` (83 Hz) to every client.
 
-    ``counts``: None -> the frame file(s) ``frame_paths`` (default: the real capture, or a synthetic
-    rest frame when shared/ is absent); a (368, 3) array -> that frame; (T, 368, 3) -> cycled.
+    ``counts``: None -> the frame file(s) ``frame_paths`` (default: the real capture,
+    :func:`default_frame_path`, or a synthetic rest frame without it); a (368, 3) array -> that
+    frame; (T, 368, 3) -> cycled.
     ``noise_counts`` adds Gaussian noise (std, counts) from ``np.random.default_rng(seed)``.
     ``model`` is the sensor model it reports: None -> that of the first frame file (the left capture
     reports ``XR23AHLCPP``), else ``XR23AHRCPP``.
@@ -595,7 +593,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--channel", default="239.74.163.2")
     ap.add_argument("--device-id", type=int, default=0)
     ap.add_argument("--xela-port", type=int, default=5000)
-    ap.add_argument("--frame", type=Path, action="append", help="xela frame JSON file(s) to stream")
+    ap.add_argument("--frame", type=Path, action="append",
+                    help="xela frame JSON file(s) to stream (default: $TWIN_SHARED/real/XR23AHRCPP_frame.json, "
+                         "else a synthetic rest frame)")
     ap.add_argument("--noise-counts", type=float, default=0.0)
     args = ap.parse_args(argv)
     with AllegroEmulator(args.channel, interface=args.interface, device_id=args.device_id) as hand, \

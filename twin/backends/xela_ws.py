@@ -1,4 +1,4 @@
-"""xela_server WebSocket client (facts §3): ``ws://host:5000``, a Welcome message, then JSON frames.
+"""XELA xela_server (1.7/1.8) WebSocket client: ``ws://host:5000``, a Welcome message, then JSON frames.
 
 :class:`XelaClient` runs an asyncio loop in one daemon thread (``xela-ws``). It connects,
 skips the Welcome message, parses every frame with the ONE parser
@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 
 def expected_model(variant: str) -> str:
-    """The XELA uSkin product on a hand variant (facts §3): ``XR23AHLCPP`` on the left hand
+    """The XELA uSkin product on a hand variant (XELA's model names): ``XR23AHLCPP`` on the left hand
     (``*_left`` variants), ``XR23AHRCPP`` otherwise."""
     return "XR23AHLCPP" if str(variant).endswith("_left") else "XR23AHRCPP"
 

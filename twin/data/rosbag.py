@@ -1,7 +1,8 @@
 """Import real Allegro Hand + XELA uSkin ROS bags (ROS1 ``.bag``, ROS2 directory / ``.mcap`` / ``.db3``)
 into trial files (domain ``"real"``), with the pure-Python ``rosbags`` package (no ROS install).
 
-Streams (facts §2, §3):
+Streams (the Allegro SDK's ROS topics, allegro_hand_ros_v4 ``allegro_node``; XELA's ``xela_server_ros``
+and ``xela_server2_ah`` messages):
 
 - follower: ``allegroHand[_N]/joint_states`` ``sensor_msgs/JointState`` (names ``joint_0.0``..``joint_15.0``;
   mapped by NAME, never by position; ``tf_prefix/joint_3.0``-style names are matched by their suffix),

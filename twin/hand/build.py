@@ -1,6 +1,7 @@
 """Build the hand's data files from the published tables.
 
-``python -m twin.hand.build [--shared ../shared]`` regenerates, under ``urdf/``:
+``python -m twin.hand.build [--shared DIR]`` regenerates, under ``urdf/``, from the reference data folder
+``DIR`` (default ``$TWIN_SHARED``; it holds ``real/uskin_geometry``):
 
 * ``allegro_right.urdf``          — uSkin hand, finger base raised 4 mm (xela.xacro HEAD / r2c; shipped default)
 * ``allegro_right_lift2p5mm.urdf`` — uSkin hand as in ahrcpcpn.urdf (2.5 mm lift, thumb tweaks)
@@ -10,9 +11,9 @@
 * ``uskin_tokens.toml``            — the 19 ViT tokens (4x4 taxel grids) and the dead-module mask
 * ``allegro_left.urdf``, ``uskin_layout_left.csv`` — a LEFT hand: the right one mirrored (y -> -y)
 
-Kinematics are the Allegro v4 joint table (facts §1, simlabrobotics/allegro_hand_ros_v4),
+Kinematics are the Allegro v4 joint table (the Allegro SDK's URDF, simlabrobotics/allegro_hand_ros_v4),
 limits the full xacro limits minus the 0.1 rad safety margin (== the URDF limits), masses
-those of the uSkin-equipped hand (xela.xacro); inertias are computed from the collision
+those of the uSkin-equipped hand (XELA's xela_models xela.xacro); inertias are computed from the collision
 geometry (the reference's off-diagonal terms are not physical).
 """
 from __future__ import annotations
@@ -20,13 +21,14 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-# ---------------------------------------------------------------- kinematics (facts §1)
+# ------------------------------- kinematics (allegro_hand_ros_v4 allegro_hand_description_right.urdf)
 FINGER_BASES = {  # finger: (base joint index, origin xyz, origin rpy)
     "index": (0, (0.0, 0.0435, -0.001542), (-0.08726646255, 0.0, 0.0)),
     "middle": (4, (0.0, 0.0, 0.0007), (0.0, 0.0, 0.0)),
@@ -37,16 +39,16 @@ FULL_LIMITS = {  # full (xacro) limits per finger joint position 0..3 and thumb 
     12: (0.363, 1.496), 13: (-0.205, 1.263), 14: (-0.289, 1.744), 15: (-0.262, 1.819),
 }
 SAFETY_MARGIN_RAD = 0.1
-# Real torque limits (N·m), PWM max / 1200 (facts §2)
+# Real torque limits (N·m): the Allegro SDK's per-joint PWM max (AllegroHandDrv.cpp) / 1200
 TORQUE_LIMITS_NM = {0: 0.3125, 1: 0.5625, 2: 0.375, 3: 0.2375, 12: 0.4375, 13: 0.3375, 14: 0.225, 15: 0.225}
-# Stock damping/friction per URDF (facts §1 table)
+# Stock damping/friction of the Allegro SDK's URDF
 DAMPING_FRICTION = {0: (3, 10), 1: (3, 5), 2: (8, 10), 3: (10, 12), 12: (3, 10), 13: (3, 5), 14: (3, 10), 15: (3, 12)}
 
 LINK_W_X = 0.0196  # finger link width (palmar axis), m
 LINK_D_Y = 0.0275  # finger link depth (lateral axis), m
 FINGER_LEN = {1: 0.054, 2: 0.0384, 3: 0.0387}
 
-# Masses with sensors mounted (facts §1, uSkin-equipped hand), kg.
+# Masses with sensors mounted (uSkin-equipped hand: XELA's xela_models xela.xacro), kg.
 MASS_KG = {
     "palm_link": 0.4288,
     "finger": {0: 0.0127, 1: 0.0809, 2: 0.0447, 3: 0.0404},
@@ -477,7 +479,9 @@ def build(shared: Path, urdf_dir: Path) -> None:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     root = Path(__file__).resolve().parents[2]
-    ap.add_argument("--shared", type=Path, default=root.parent / "shared")
+    env = os.environ.get("TWIN_SHARED")
+    ap.add_argument("--shared", type=Path, default=Path(env) if env else None, required=not env,
+                    help="the reference data folder (holds real/uskin_geometry); default $TWIN_SHARED")
     ap.add_argument("--out", type=Path, default=root / "urdf")
     a = ap.parse_args(argv)
     build(a.shared, a.out)

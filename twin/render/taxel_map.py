@@ -5,7 +5,7 @@ Grid: ``urdf/uskin_display_grid.csv`` (a copy of XELA's ``std_xela_taxel_viz_ahv
 from the palm side (ring finger left, index right, thumb lower right, palm modules bottom left).
 
 Forces: ``Fz_N = (z - z0) * 0.000729`` and ``Fx_N, Fy_N = (x - x0, y - y0) * 0.000628`` (uSkin
-sensitivity H, facts/allegro_uskin.md), with the per-taxel zero ``z0``/``x0``/``y0`` from the trial's
+sensitivity H, XELA's uSPa46 datasheet), with the per-taxel zero ``z0``/``x0``/``y0`` from the trial's
 first tick (``baseline="first"``) or, for z, the trial minimum (``baseline="min"``). This is the
 linear datasheet conversion, not a calibration. Cell colour = inferno(clip(Fz / force_max_N, 0, 1));
 shear is an arrow from the cell centre (sensor x to the right, sensor y up in the map; not rotated

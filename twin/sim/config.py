@@ -22,7 +22,7 @@ class WorldConfig:
     palm_height_m: float = 0.105           # palm pad centre above the table top
     hand_pitch_deg: float = 5.0            # + = finger direction tilted down toward the table
     armature_kgm2: float = 3e-3            # added to every finger link inertia (reflected rotor inertia)
-    joint_filter: bool = False             # the real driver's q/dq filter (facts §2) before the PD law
+    joint_filter: bool = False             # the Allegro SDK's q/dq filter (allegro_node.cpp) before the PD law
     table_size_m: tuple[float, float, float] = (0.50, 0.50, 0.04)
     table_center_x_m: float = 0.10
     table_mass_kg: float = 5.0

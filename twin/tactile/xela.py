@@ -1,6 +1,6 @@
 """xela_server WebSocket JSON frames: one parser and one serialiser for sim and real.
 
-A frame (facts §3; XELA ``xela_server`` 1.7/1.8 WebSocket output) has top-level ``message``
+A frame (XELA ``xela_server`` 1.7/1.8 WebSocket output) has top-level ``message``
 (frame counter), ``time`` (epoch s), ``sensors`` (count), ``type``, ``version``, ``sendtime`` and
 one object per sensor keyed ``"1"``, ``"2"``, ... Each sensor object carries ``model``,
 ``taxels``, ``data`` (comma-separated 4-hex-digit values, x,y,z per taxel; real servers put raw
