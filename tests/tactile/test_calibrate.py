@@ -66,3 +66,27 @@ def test_bad_recordings_fail_clearly(tmp_path):
         load_recording([tmp_path / "bad.json"])
     with pytest.raises(CalibrationError, match="no such file"):
         load_recording([tmp_path / "missing.json"])
+
+
+def test_calibration_inputs_fail_with_one_error_and_write_nothing(tmp_path, real_dir):
+    right = (real_dir / "XR23AHRCPP_frame.json").read_text()
+    left = (real_dir / "XR23AHLCPP_frame.json").read_text()
+    (tmp_path / "binary.json").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(CalibrationError, match=r"binary\.json: not UTF-8"):
+        load_recording([tmp_path / "binary.json"])
+    (tmp_path / "trace.csv").write_text("time,Force 1X\n0.0,0.01\n")
+    with pytest.raises(CalibrationError, match=r"trace\.csv: unsupported recording format '\.csv'"):
+        load_recording([tmp_path / "trace.csv"])
+    (tmp_path / "both").mkdir()
+    (tmp_path / "both" / "r.json").write_text(right)
+    (tmp_path / "both" / "l.json").write_text(left)
+    with pytest.raises(CalibrationError, match=r"several sensor models.*XR23AHLCPP: .*l\.json.*XR23AHRCPP: .*r\.json"):
+        load_recording([tmp_path / "both"])
+    assert load_recording([tmp_path / "both" / "r.json"]).models == {str(tmp_path / "both" / "r.json"): "XR23AHRCPP"}
+    # loaded frames without 'calibrated' forces, or of the other hand: nothing is written
+    out = tmp_path / "cal"
+    with pytest.raises(CalibrationError, match="calibrated"):
+        calibrate("r", [tmp_path / "both" / "r.json"], out, loaded=[tmp_path / "both" / "r.json"])
+    with pytest.raises(CalibrationError, match="different sensor models"):
+        calibrate("r", [tmp_path / "both" / "r.json"], out, loaded=[tmp_path / "both" / "l.json"])
+    assert not out.exists() or not any(out.iterdir())

@@ -34,6 +34,8 @@ from twin.tactile.xela import FrameError, parse_frame
 
 N_TAXELS = 368
 MIN_NOISE_FRAMES = 10
+FRAME_SUFFIXES = (".json", ".jsonl")  # xela_server frames, one per file or one per line
+TRIAL_SUFFIXES = (".h5",)
 
 
 @dataclass
@@ -43,18 +45,30 @@ class Recording:
     counts: np.ndarray
     forces_N: np.ndarray | None
     sources: list[str]
+    models: dict[str, str]  # sensor model per source (xela_server "model"; trials: their transducer id)
 
 
-def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
-    text = path.read_text()
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(f"{path}: not UTF-8 text (byte {exc.start}): expected xela_server JSON frames "
+                               f"({', '.join(FRAME_SUFFIXES)}) or trial files ({', '.join(TRIAL_SUFFIXES)})") from None
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read: {exc}") from None
+
+
+def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | None], set[str]]:
+    """(counts, forces or None, sensor models) of every frame in a frame file or JSON-lines log."""
+    text = _read_text(path)
     try:
         f = parse_frame(text, source=str(path))
-        return [f.counts], [f.forces_N]
+        return [f.counts], [f.forces_N], {f.model}
     except FrameError as whole_err:
         lines = [ln for ln in text.splitlines() if ln.strip()]
         if len(lines) < 2:
             raise CalibrationError(str(whole_err)) from whole_err
-        counts, forces = [], []
+        counts, forces, models = [], [], set()
         for k, ln in enumerate(lines, start=1):
             try:
                 f = parse_frame(ln, source=f"{path}:{k}")
@@ -64,7 +78,8 @@ def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | N
                 raise CalibrationError(str(exc)) from exc
             counts.append(f.counts)
             forces.append(f.forces_N)
-        return counts, forces
+            models.add(f.model)
+        return counts, forces, models
 
 
 def load_recording(sources: list[str | os.PathLike]) -> Recording:
@@ -86,18 +101,40 @@ def load_recording(sources: list[str | os.PathLike]) -> Recording:
         raise CalibrationError(f"no recordings found in {list(map(str, sources))}")
     counts: list[np.ndarray] = []
     forces: list[np.ndarray | None] = []
+    models: dict[str, str] = {}
     for p in paths:
-        if p.suffix == ".h5":
-            tr = read_trial(p, load_sim=False)
+        if p.suffix in TRIAL_SUFFIXES:
+            from twin.data.trial import TrialError
+
+            try:
+                tr = read_trial(p, load_sim=False)
+            except TrialError as exc:
+                raise CalibrationError(str(exc)) from None
             counts += list(tr.tactile_counts)
             forces += [None] * tr.n_ticks
-        else:
-            c, f = _frames_from_json(p)
+            tid = tr.meta.transducer_id
+            if tid.startswith("xela:"):  # a real recording names the server's sensor model
+                models[str(p)] = tid[len("xela:"):]
+        elif p.suffix in FRAME_SUFFIXES:
+            c, f, m = _frames_from_json(p)
+            if len(m) > 1:
+                raise CalibrationError(f"{p}: frames of several sensor models {sorted(m)}: one hand per calibration")
             counts += c
             forces += f
+            models.update({str(p): mm for mm in m})
+        else:
+            raise CalibrationError(f"{p}: unsupported recording format {p.suffix or '(no suffix)'!r}: expected "
+                                   f"xela_server JSON frames ({', '.join(FRAME_SUFFIXES)}) or trial files "
+                                   f"({', '.join(TRIAL_SUFFIXES)})")
+    distinct = sorted(set(models.values()))
+    if len(distinct) > 1:
+        by_model = {m: [src for src, mm in models.items() if mm == m] for m in distinct}
+        raise CalibrationError("recordings of several sensor models, one hand per calibration: "
+                               + "; ".join(f"{m}: {', '.join(srcs[:3])}{' ...' if len(srcs) > 3 else ''}"
+                                           for m, srcs in by_model.items()))
     C = np.stack(counts).astype(np.uint16)
     F = np.stack(forces) if all(f is not None for f in forces) else None
-    return Recording(C, F, [str(p) for p in paths])
+    return Recording(C, F, [str(p) for p in paths], models)
 
 
 @dataclass
@@ -130,6 +167,13 @@ def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLi
     base_path = Path(base) if base else asset_dir("calibration") / DEFAULT_CONFIG
     params = load_config(TransducerParams, base_path)
     rec = load_recording(rest)
+    lrec = load_recording(loaded) if loaded else None  # every input is read before anything is written
+    if lrec is not None:
+        both = sorted(set(rec.models.values()) | set(lrec.models.values()))
+        if len(both) > 1:
+            raise CalibrationError(f"--rest and --loaded recordings are of different sensor models {both}")
+        if lrec.forces_N is None:
+            raise CalibrationError("loaded recordings must carry 'calibrated' forces (xela_server calibration=on)")
     baseline = fit_baseline(rec.counts)
     noise = None
     if len(rec.counts) >= MIN_NOISE_FRAMES:
@@ -137,17 +181,12 @@ def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLi
         noise = [float(v) for v in np.median(sd, axis=0)]
         params = replace(params, noise_std_x_LSB=noise[0], noise_std_y_LSB=noise[1], noise_std_z_LSB=noise[2])
     params = replace(params, name=name, baseline_file=f"{name}_baseline.csv")
-    save_baseline(baseline, out / params.baseline_file,
-                  comment=f"rest baseline fitted by twin calibrate from {len(rec.counts)} frames:\n"
-                          + "\n".join(rec.sources[:20]))
     sens_med = None
     n_fit = 0
     n_loaded = 0
-    if loaded:
-        lrec = load_recording(loaded)
+    sens_text = None
+    if lrec is not None:
         n_loaded = len(lrec.counts)
-        if lrec.forces_N is None:
-            raise CalibrationError("loaded recordings must carry 'calibrated' forces (xela_server calibration=on)")
         sens = fit_sensitivity(lrec.counts, lrec.forces_N, baseline)
         ok = np.isfinite(sens) & (sens > 0)
         n_fit = int(ok.all(axis=1).sum())
@@ -160,7 +199,12 @@ def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLi
                  "server_index,x,y,z"]
         lines += [f"{i}," + ",".join("" if not np.isfinite(v) else f"{v:.4f}" for v in row)
                   for i, row in enumerate(sens)]
-        atomic_write_text(out / params.sensitivity_file, "\n".join(lines) + "\n")
+        sens_text = "\n".join(lines) + "\n"
+    save_baseline(baseline, out / params.baseline_file,
+                  comment=f"rest baseline fitted by twin calibrate from {len(rec.counts)} frames:\n"
+                          + "\n".join(rec.sources[:20]))
+    if sens_text is not None:
+        atomic_write_text(out / params.sensitivity_file, sens_text)
     toml_path = out / f"{name}.toml"
     header = (f"# Transducer fitted by `twin calibrate` from {len(rec.counts)} rest frames"
               f"{f' and {n_loaded} loaded frames' if n_loaded else ''}; other fields from {base_path.name}.\n")
