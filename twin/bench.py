@@ -9,16 +9,17 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import sys
 import time
+
+from twin.stdio import redirect_fd
 
 BENCH_SECTIONS = {
     "sim": "twin.sim.bench:bench",            # ms per tick, real-time factor, physics-only cost
     "tactile": "twin.tactile.bench:bench",    # emulation cost per sample vs physics
     "collect": "twin.data.bench:bench",       # trials per hour, 1 vs 2 workers
     "render": "twin.render.bench:bench",      # frames per second, 1 vs 2 workers
-    "learn": "twin.learn.bench:bench",        # training seq/s batched vs per-step, inference latency
+    "learn": "twin.learn.bench:bench",        # training step time, old vs fused (fp32, bf16), inference latency
 }
 
 
@@ -44,15 +45,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.json:
         return _run(args)
     # --json: stdout carries only the JSON object; whatever the sections (or C libraries) print goes to stderr
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    with redirect_fd(1, 2):
         results = _collect(args)
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
     print(json.dumps(results, indent=2))
     return 0
 

@@ -15,10 +15,8 @@ that diverges anyway raises :class:`SimulationDiverged` at the end of the contro
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import os
-import sys
 import tempfile
 from pathlib import Path
 from typing import NamedTuple
@@ -33,6 +31,7 @@ from twin.hand.spec import PD_DIVISOR
 from twin.sim.config import SceneConfig, WorldConfig
 from twin.sim.objects import ObjectSpec, load_object_spec
 from twin.sim.softmesh import tet_volume, write_vtk
+from twin.stdio import redirect_fd
 
 PALM_PAD_LOCAL = np.array([0.018, 0.0, -0.0365])  # palm pad surface centre, palm frame (m)
 
@@ -45,26 +44,6 @@ class SimulationDiverged(RuntimeError):
     def __init__(self, object_name: str, seed: int, time_s: float, detail: str) -> None:
         self.object_name, self.seed, self.time_s, self.detail = object_name, seed, time_s, detail
         super().__init__(f"soft object {object_name!r} diverged (seed {seed}, t = {time_s:.4f} s): {detail}")
-
-
-@contextlib.contextmanager
-def _quiet_c_stdout():
-    """Silence output written by C code to file descriptor 1 (PyBullet's loaders print statistics)."""
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (captured): nothing to silence
-        yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
 
 
 def start_pose(spec: HandSpec) -> np.ndarray:
@@ -232,7 +211,7 @@ class World:
         quat = p.getQuaternionFromEuler([0, 0, math.radians(params["yaw_deg"])])
         if obj.soft:
             sp = obj.soft_params
-            with _quiet_c_stdout():  # loadSoftBody prints mesh statistics from C
+            with redirect_fd(1, os.devnull):  # loadSoftBody prints mesh statistics from C
                 bid = p.loadSoftBody(str(self._vtk_path(obj)), basePosition=pos, baseOrientation=quat, scale=1.0,
                                  mass=obj.mass_kg, useNeoHookean=1, NeoHookeanMu=sp.mu_Pa, NeoHookeanLambda=sp.lambda_Pa,
                                  NeoHookeanDamping=sp.damping, collisionMargin=sp.collision_margin_m,
