@@ -40,7 +40,7 @@ def test_welcome_then_real_frames(server, real_dir):
         st = cli.stats()
         assert st.welcome is not None and st.welcome["message"] == "Welcome"
         assert st.connected and st.connects == 1 and st.bad_frames == 0
-        assert cli.age_s() < 0.5
+        assert cli.age_s() < 0.5  # 83 Hz stream: only a test thread starved for 0.5 s sees more
 
 
 def test_malformed_frames_are_counted_not_raised(server):
@@ -62,9 +62,13 @@ def test_stale_frames_do_not_refresh_the_age(server):
         server.go_stale()
         assert wait_until(lambda: cli.stats().stale_frames >= 5)
         assert cli.age_s() > 0.03
+        t_resume = time.monotonic()
         server.resume()
-        cli.wait_for_frame(1.0)
-        assert cli.age_s() < 0.1
+        s = cli.wait_for_frame(1.0)
+        # a fresh frame refreshed the age: it counts from that frame's arrival, after the resume
+        # (not from "now", which a starved test thread could see arbitrarily late)
+        assert cli.latest().rx_time_s >= s.rx_time_s >= t_resume
+        assert cli.age_s(now=s.rx_time_s) <= 0.0
 
 
 def test_reconnects_with_backoff_after_the_server_goes_away(server):
@@ -90,6 +94,7 @@ def test_no_server_times_out_cleanly():
     with pytest.raises(TimeoutError, match=str(port)):
         cli.wait_for_frame(0.3)
     cli.stop()
+    # the 0.3 s timeout plus stopping the client thread (a reconnect back-off of 20 ms): seconds spare
     assert time.monotonic() - t0 < 2.5 and not cli.running
 
 
