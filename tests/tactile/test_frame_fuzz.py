@@ -1,9 +1,9 @@
 """Property test of the xela frame parser: mutations of the two real frames raise only FrameError,
 and whatever is accepted is a well-formed frame (uint16 counts in range, finite fields).
 
-Profiles: ``ci`` (default, a few hundred examples per test, derandomised, well under 30 s) and
-``long`` (``TWIN_FUZZ=long``: 20000 examples per test, random). With ``-s`` the long profile
-prints how many frames were tried, accepted and rejected and the slowest parse::
+Profiles: ``ci`` (default, a few hundred examples per test, derandomised, well under 30 s),
+``medium`` (``TWIN_FUZZ=medium``: 3000 per test, random, about a minute) and ``long``
+(``TWIN_FUZZ=long``: 20000 examples per test, random). With ``-s`` the random profiles print how many frames were tried, accepted and rejected and the slowest parse::
 
     TWIN_FUZZ=long python -m pytest -q -s tests/tactile/test_frame_fuzz.py
 """
@@ -30,6 +30,7 @@ _COMMON = dict(deadline=None, database=None, print_blob=True,
                                       HealthCheck.filter_too_much])
 settings.register_profile("ci", max_examples=400, derandomize=True, **_COMMON)
 settings.register_profile("long", max_examples=20000, **_COMMON)
+settings.register_profile("medium", max_examples=3000, **_COMMON)  # TWIN_FUZZ=medium: a quicker random run
 PROFILE = os.environ.get("TWIN_FUZZ", "ci")
 FUZZ = settings.get_profile(PROFILE)
 PER_CASE_LIMIT_S = 2.0  # generous: a 1 MiB worst case parses in well under 0.1 s

@@ -172,7 +172,7 @@ BAD_FRAMES = [
     ("version number", _edit(("version",), 1.8), r"field 'version' must be a string, got float 1.8"),
     ("sensor id mismatch", _edit(("1", "sensor"), "2"), r"field 'sensor' = '2' does not match its key '1'"),
     ("huge integer literal", _text_sub('"message":2987', '"message":' + "9" * 5000),
-     r"an integer literal of 5000 digits"),
+     r"a number literal of 5000 digits"),
     ("duplicate key", _text_sub('"sensors":1', '"sensors":1,"sensors":2'), r"key 'sensors' appears twice"),
     ("over 1 MiB", lambda text: text + " " * (1 << 20), r"exceeds the 1048576"),
     ("not UTF-8", lambda text: text.encode()[:40] + b"\xff" + text.encode()[41:], r"not UTF-8 text \(byte 40"),

@@ -33,7 +33,9 @@ TEMP_RANGE_K = (0.0, 1000.0)  # exclusive physical bounds for ``temp`` (Kelvin),
 AXES = "xyz"
 
 _HEX = re.compile(r"[0-9A-Fa-f]{1,4}\Z", re.ASCII)
-_STRING = re.compile(r'"(?:[^"\\]|\\.)*"?', re.DOTALL)  # a JSON string (or an unterminated one, to the end)
+# a whole ``data`` string of valid values (one C-level match; the per-value loop only names a bad one)
+_HEX_LIST = re.compile(r"[ \t\r\n]*[0-9A-Fa-f]{1,4}[ \t\r\n]*(?:,[ \t\r\n]*[0-9A-Fa-f]{1,4}[ \t\r\n]*)*\Z", re.ASCII)
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)  # a JSON string (or an unterminated one, to the end)
 _BRACKETS = np.zeros(256, np.int8)
 _BRACKETS[[ord("["), ord("{")]] = 1
 _BRACKETS[[ord("]"), ord("}")]] = -1
@@ -82,12 +84,6 @@ class _JsonRefused(Exception):
     """Raised from inside ``json.loads`` hooks; turned into a FrameError by the caller."""
 
 
-def _parse_int(s: str) -> int:
-    if len(s.lstrip("-")) > MAX_INT_DIGITS:
-        raise _JsonRefused(f"an integer literal of {len(s)} digits (more than {MAX_INT_DIGITS})")
-    return int(s)
-
-
 def _pairs(pairs: list[tuple[str, Any]]) -> dict:
     out: dict = {}
     for k, v in pairs:
@@ -99,12 +95,18 @@ def _pairs(pairs: list[tuple[str, Any]]) -> dict:
 
 def json_depth(text: str) -> int:
     """Deepest ``[``/``{`` nesting of ``text`` outside JSON strings (linear time, no recursion)."""
-    bare = _STRING.sub("", text)
+    return _scan(_STRING.sub("", text))[0]
+
+
+def _scan(bare: str) -> tuple[int, int]:
+    """(deepest bracket nesting, longest run of digits) of JSON text with its strings removed."""
     b = np.frombuffer(bare.encode("utf-8", "surrogatepass"), np.uint8)
     if b.size == 0:
-        return 0
-    d = np.cumsum(_BRACKETS[b], dtype=np.int64)
-    return int(d.max(initial=0))
+        return 0, 0
+    depth = int(np.cumsum(_BRACKETS[b], dtype=np.int64).max(initial=0))
+    breaks = np.flatnonzero((b < 0x30) | (b > 0x39))  # positions of non-digits
+    runs = np.diff(np.concatenate(([-1], breaks, [b.size]))) - 1
+    return depth, int(runs.max(initial=0))
 
 
 def _is_num(v: Any) -> bool:
@@ -155,10 +157,11 @@ def _float_array(obj: dict, key: str, n_taxels: int, per: int, where: str,
                  bounds: tuple[float, float] | None = None, unit: str = "") -> np.ndarray:
     """(n_taxels * per,) float64 of finite numbers (optionally inside the open interval ``bounds``)."""
     vals = _list(obj, key, n_taxels * per, where)
-    for k, v in enumerate(vals):
-        if not _is_num(v):
-            raise FrameError(f"{where}: field '{key}' {_value_name(k, per)}: expected a number, "
-                             f"got {_desc(v)}")
+    if not set(map(type, vals)) <= {int, float}:  # bool is an int subclass, not int: refused here
+        for k, v in enumerate(vals):
+            if not _is_num(v):
+                raise FrameError(f"{where}: field '{key}' {_value_name(k, per)}: expected a number, "
+                                 f"got {_desc(v)}")
     arr = np.array(vals, dtype=np.float64)  # ints <= MAX_INT_DIGITS digits convert without overflow
     bad = ~np.isfinite(arr)
     if bounds is not None:
@@ -185,11 +188,14 @@ def _load(text: str | bytes | bytearray | memoryview, source: str) -> Any:
         raise FrameError(f"{source}: a frame is text or bytes, got {type(text).__name__}")
     elif len(text) > MAX_FRAME_BYTES:
         raise FrameError(f"{source}: frame of {len(text)} characters exceeds the {MAX_FRAME_BYTES} limit")
-    depth = json_depth(text)
+    depth, digits = _scan(_STRING.sub("", text))  # outside JSON strings
     if depth > MAX_JSON_DEPTH:
         raise FrameError(f"{source}: not valid JSON for a frame: nesting depth {depth} exceeds {MAX_JSON_DEPTH}")
+    if digits > MAX_INT_DIGITS:  # before int() or float() see it: no OverflowError, bounded time
+        raise FrameError(f"{source}: not valid JSON for a frame: a number literal of {digits} digits "
+                         f"(more than {MAX_INT_DIGITS})")
     try:
-        return json.loads(text, strict=False, parse_int=_parse_int, object_pairs_hook=_pairs)
+        return json.loads(text, strict=False, object_pairs_hook=_pairs)
     except json.JSONDecodeError as exc:
         raise FrameError(f"{source}: not valid JSON ({exc.msg} at char {exc.pos})") from None
     except _JsonRefused as exc:
@@ -222,6 +228,8 @@ def _hex_counts(raw: Any, n: int, where: str) -> np.ndarray:
     parts = raw.split(",")
     if len(parts) != n:
         raise FrameError(f"{where}: field 'data' has {len(parts)} values, expected {n}")
+    if _HEX_LIST.match(raw):
+        return np.array([int(p, 16) for p in parts], dtype=np.int64)  # int() ignores the whitespace
     out = np.empty(n, np.int64)
     for k, p in enumerate(parts):
         p = p.strip(" \t\r\n")
@@ -234,6 +242,13 @@ def _hex_counts(raw: Any, n: int, where: str) -> np.ndarray:
 
 def _int_counts(vals: list, where: str) -> np.ndarray:
     """``integer``: (n,) ints in 0..65535 (never bool, float or string) -> int64."""
+    if set(map(type, vals)) == {int}:  # the usual frame: one vectorised range check
+        try:
+            arr = np.array(vals, dtype=np.int64)
+        except OverflowError:  # beyond int64: the loop below names the value
+            arr = None
+        if arr is not None and not ((arr < 0) | (arr > 0xFFFF)).any():
+            return arr
     for k, v in enumerate(vals):
         if type(v) is not int:
             raise FrameError(f"{where}: field 'integer' {_value_name(k, 3)}: expected an integer count, "
