@@ -266,3 +266,26 @@ def test_status_text_is_whole_inside_its_panel(hand, monkeypatch, width, height)
         assert not text.endswith("~"), text
         assert x <= ox and ox + frames.text_width_px(text, scale) <= x + w, (text, ox, w)
         assert y < oy <= y + h, (text, oy)
+
+
+def test_a_scaled_view_looks_like_the_full_resolution_one(sim_trial_path, hand):
+    from twin.render.frames import FrameRenderer
+
+    trial = read_trial(sim_trial_path)
+    frames = {}
+    for s in (1.0, 0.75):
+        cfg = RenderConfig(progress=False, view_scale=s)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r = FrameRenderer(trial, hand, cfg)
+        try:
+            frames[s] = r.render(MOVE_FROM)
+        finally:
+            r.close()
+    view = frame_layout(RenderConfig()).view
+    assert frames[1.0].shape == frames[0.75].shape
+    assert 0 < _mean_abs(frames[1.0], frames[0.75], view) < 6.0  # edges soften; the picture is the same
+    x, y, w, h = frame_layout(RenderConfig()).taxels
+    assert _mean_abs(frames[1.0], frames[0.75], (x, y, w, h)) == 0.0  # the overlays are not scaled
+    with pytest.raises(ValueError, match="view_scale"):
+        RenderConfig(view_scale=0.1).validate()

@@ -6,6 +6,11 @@ end to end (scene rebuild + tiny renderer + overlays + H.264 encode) with ``work
 gain less. ``cpu_parallel_ceiling_2p`` is a control taken in the same run: the speed-up of a pure
 Python busy loop on 2 processes vs 1, i.e. how much of a second core this machine gives right now
 (on a shared box it can be ~1.0, and then ``speedup_2w`` cannot exceed it).
+
+``stage_ms_*`` split one worker's frame into its parts, timed in-process on the same trial: the 3-D
+pass (scene update + camera at the configured ``view_scale``; ``stage_ms_view_full_res`` at scale 1
+for comparison), the hand glyphs, the overlays (taxel map, joint strip, text) and the H.264 encoder
+(wall time of feeding the frames to ffmpeg and finishing the file).
 """
 from __future__ import annotations
 
@@ -65,6 +70,61 @@ def cpu_parallel_ceiling(n: int = 3_000_000) -> float:
     return serial / parallel
 
 
+def stage_times(trial, n: int) -> dict:
+    """Mean ms per frame of each stage of a frame (see the module doc), over ``n`` ticks of ``trial``."""
+    from dataclasses import replace
+
+    from twin.hand import load_hand
+    from twin.render.config import RenderConfig
+    from twin.render.frames import FrameRenderer, PANEL_RGB
+    from twin.render.taxel_map import taxel_forces_N
+    from twin.render.video import Mp4Writer
+
+    cfg = RenderConfig(workers=1, progress=False)
+    out: dict = {}
+    frames = []
+    for key, c in (("view", cfg), ("view_full_res", replace(cfg, view_scale=1.0))):
+        r = FrameRenderer(trial, load_hand(), c)
+        try:
+            cam, (_, _, w, h) = c.cameras[0], r.layout.tiles[0]
+            r.render(0)  # warm
+            t_view = t_glyph = t_over = 0.0
+            for t in range(n):
+                t0 = time.perf_counter()
+                r.scene.set_tick(t)
+                ci = r._camera(cam, w, h)
+                t1 = time.perf_counter()
+                forces = taxel_forces_N(trial.tactile_counts[t], r.baseline)
+                tile = np.ascontiguousarray(ci.rgb)
+                r._draw_glyphs(tile, ci, cam, r.scene.taxel_world_m(), forces)
+                t2 = time.perf_counter()
+                img = np.empty((r.layout.height, r.layout.width, 3), np.uint8)
+                img[:] = PANEL_RGB
+                r._draw_taxel_panel(img, forces)
+                r._draw_joints(img, t)
+                r._draw_text(img, t)
+                t3 = time.perf_counter()
+                t_view, t_glyph, t_over = t_view + t1 - t0, t_glyph + t2 - t1, t_over + t3 - t2
+                if key == "view":
+                    frames.append(r.render(t))
+        finally:
+            r.close()
+        out[f"stage_ms_{key}"] = round(1e3 * t_view / n, 2)
+        if key == "view":
+            out["stage_ms_glyphs"] = round(1e3 * t_glyph / n, 2)
+            out["stage_ms_overlays"] = round(1e3 * t_over / n, 2)
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        w = Mp4Writer(Path(d) / "enc.mp4", cfg.width, cfg.height, 20.0, crf=cfg.crf, preset=cfg.preset)
+        for f in frames:
+            w.write(f)
+        w.close()
+        out["stage_ms_encode"] = round(1e3 * (time.perf_counter() - t0) / n, 2)
+    out["view_scale"] = cfg.view_scale
+    out["preset"] = cfg.preset
+    return out
+
+
 def bench(quick: bool = False) -> dict:
     import warnings
 
@@ -87,4 +147,5 @@ def bench(quick: bool = False) -> dict:
             sha[w] = rep.sha256
         out["speedup_2w"] = round(out["frames_per_s_2w"] / out["frames_per_s_1w"], 3)
         out["same_file_1w_2w"] = sha[1] == sha[2]
+        out.update(stage_times(trial, 20 if quick else 60))
     return out

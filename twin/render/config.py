@@ -64,7 +64,9 @@ class RenderConfig:
     z over the trial (robust when the first tick is already in contact; x/y then use the first tick).
     force_max_N: normal force at the top of the colour scale; shear_max_N: shear for a full-cell
     arrow. hand_glyphs: also draw pressed taxels as dots on the 3-D hand (depth-tested).
-    shadows: tiny-renderer shadows. crf/preset: libx264 quality (lower crf = better, 0..51).
+    shadows: tiny-renderer shadows. view_scale: the 3-D view is drawn at this fraction of its tile's
+    pixels and scaled up (the CPU renderer's cost grows with the pixel count: 0.75 draws 56 % of them;
+    1 = full resolution). crf/preset: libx264 quality (lower crf = better, 0..51) and speed.
     progress: tqdm bar on stderr.
     """
 
@@ -81,8 +83,9 @@ class RenderConfig:
     shear_max_N: float = 0.4
     hand_glyphs: bool = True
     shadows: bool = True
+    view_scale: float = 0.75
     crf: int = 20
-    preset: str = "medium"
+    preset: str = "veryfast"
     progress: bool = True
 
     def validate(self) -> None:
@@ -104,5 +107,7 @@ class RenderConfig:
             raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")
         if self.force_max_N <= 0 or self.shear_max_N <= 0:
             raise ValueError("force_max_N and shear_max_N must be > 0")
+        if not 0.25 <= self.view_scale <= 1:
+            raise ValueError(f"view_scale must be in 0.25..1, got {self.view_scale}")
         if not 0 <= self.crf <= 51:
             raise ValueError(f"crf must be in 0..51, got {self.crf}")

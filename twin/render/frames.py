@@ -169,7 +169,7 @@ class FrameRenderer:
         self.scene.set_tick(t)
         taxels_w = self.scene.taxel_world_m() if cfg.hand_glyphs else None
         for cam, (x, y, w, h) in zip(cfg.cameras, lay.tiles):
-            ci = self.scene.render(cam, w, h)
+            ci = self._camera(cam, w, h)
             tile = ci.rgb
             if taxels_w is not None:
                 tile = np.ascontiguousarray(tile)
@@ -180,6 +180,19 @@ class FrameRenderer:
             self._draw_joints(img, t)
             self._draw_text(img, t)
         return img
+
+    def _camera(self, cam, w: int, h: int):
+        """The camera image at the tile's size (w, h), drawn at ``view_scale`` of it and scaled up
+        (colour bilinear, depth nearest, so occlusion tests stay exact at drawn pixels)."""
+        s = self.config.view_scale
+        rw, rh = max(16, int(round(w * s))), max(16, int(round(h * s)))
+        ci = self.scene.render(cam, rw, rh)
+        if (rw, rh) == (w, h):
+            return ci
+        import cv2
+
+        return ci._replace(rgb=cv2.resize(ci.rgb, (w, h), interpolation=cv2.INTER_LINEAR),
+                           depth_m=cv2.resize(ci.depth_m, (w, h), interpolation=cv2.INTER_NEAREST))
 
     def _draw_glyphs(self, tile: np.ndarray, ci, cam, taxels_w: np.ndarray, forces: np.ndarray) -> None:
         import cv2

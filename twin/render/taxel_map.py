@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import csv
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from twin.assets import asset_path
+from twin.hand.spec import N_TAXELS
 
-N_TAXELS = 368
 GRID_FILE = "uskin_display_grid.csv"
 Z_N_PER_LSB = 0.000729
 XY_N_PER_LSB = 0.000628
@@ -78,6 +78,18 @@ class TaxelMapGeometry:
     def centre(self, i: int) -> tuple[int, int]:
         x0, y0, x1, y1 = self.cells[i]
         return (int(x0 + x1) // 2, int(y0 + y1) // 2)
+
+    @cached_property
+    def pixels(self) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+        """Every cell pixel at once: ((ys, xs) frame coordinates, (P,) taxel index), a later cell
+        drawn over an earlier one where they meet."""
+        x0, y0 = self.cells[:, :2].min(axis=0)
+        x1, y1 = self.cells[:, 2:].max(axis=0)
+        index = np.full((max(0, y1 - y0), max(0, x1 - x0)), -1, np.int32)
+        for i, (a, b, c, d) in enumerate(self.cells):
+            index[b - y0:d - y0, a - x0:c - x0] = i
+        ys, xs = np.nonzero(index >= 0)
+        return (ys + y0, xs + x0), index[ys, xs]
 
 
 def map_geometry(rect: tuple[int, int, int, int], grid: DisplayGrid | None = None) -> TaxelMapGeometry:
@@ -137,9 +149,8 @@ def draw_taxel_map(img: np.ndarray, geom: TaxelMapGeometry, forces_N: np.ndarray
     import cv2
 
     cols = force_colours(forces_N[:, 2], force_max_N)
-    for i in range(N_TAXELS):
-        x0, y0, x1, y1 = geom.cells[i]
-        img[y0:y1, x0:x1] = cols[i]
+    where, index = geom.pixels
+    img[where] = cols[index]
     shear = forces_N[:, :2]
     mag = np.hypot(shear[:, 0], shear[:, 1])
     L = 1.5 * geom.cell_px
