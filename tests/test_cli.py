@@ -95,6 +95,8 @@ MISTAKES: list[tuple[list[str], tuple[str, ...]]] = [
     (["analyze", "--checkpoint", "c.pt", "--out", "a"], ("TRIALS",)),
     # bench
     (["bench", "--only", "nope"], ("--only",)),
+    (["bench", "--compare", "nope.json"], ("--compare", "nope.json", "cannot read")),
+    (["bench", "--compare", "typo.toml"], ("--compare", "typo.toml", "not JSON")),
 ]
 
 
