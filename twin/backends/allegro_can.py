@@ -32,7 +32,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from twin.hand import HandSpec
-from twin.hand.spec import PD_DIVISOR
+from twin.hand.spec import N_JOINTS, PD_DIVISOR
 
 # ----------------------------------------------------------------------------- constants
 ID_POSITION = 0x20  # + finger, hand -> host
@@ -48,7 +48,6 @@ ID_SERIAL = 0x88  # RTR
 ID_SET_POSITION = 0xE0  # + finger (unused in v4 SDKs)
 
 N_FINGERS = 4
-N_JOINTS = 16
 RAD_PER_COUNT = (333.3 / 65536.0) * math.pi / 180.0  # ~8.877e-5 rad per count
 TORQUE_TO_PWM = PD_DIVISOR  # 1200 PWM units per Nm (v4, 12 V)
 PWM_LIMIT = 1200  # global PWM limit (v4)

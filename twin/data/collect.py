@@ -42,10 +42,6 @@ import shutil
 import sys
 import tempfile
 import time
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10: the tomli backport (a dependency there)
-    import tomli as tomllib
 import traceback
 import zlib
 from collections import deque
@@ -53,7 +49,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from twin.config import atomic_write_text, dumps_toml
+from twin.config import atomic_write_text, dumps_toml, tomllib
 from twin.data.trial import TrialError, TrialInfo, is_temporary, read_info
 
 DEFAULT_RUNNER = "twin.control.tasks:run_trial_task"

@@ -48,14 +48,14 @@ from typing import Any
 
 import numpy as np
 
+from twin.hand.spec import N_JOINTS, N_TAXELS
+
 SCHEMA = "twin.trial"
 SCHEMA_VERSION = 1
 USERBLOCK = 512  # bytes reserved before the HDF5 superblock for the integrity seal
 SEAL_MAGIC = b"TWIN-TRIAL-SEAL "
 ATTRS_CRC = "attrs_crc32"  # attribute (and seal key): CRC32 of the other attributes, see _attrs_crc
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"  # HDF5 format spec: superblock at byte 0, 512, 1024, 2048, ...
-N_JOINTS = 16
-N_TAXELS = 368
 
 
 class TrialError(ValueError):

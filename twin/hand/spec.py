@@ -8,10 +8,6 @@ from __future__ import annotations
 
 import csv
 import math
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10: the tomli backport (a dependency there)
-    import tomli as tomllib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -20,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.assets import asset_dir
+from twin.config import tomllib
 
 N_JOINTS = 16
 N_TAXELS = 368

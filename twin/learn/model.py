@@ -42,9 +42,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-N_TOKENS = 19
+from twin.hand.spec import N_JOINTS, N_TOKENS
+
 TOKEN_DIM = 48
-N_JOINTS = 16
 N_TACTILE = N_TOKENS * TOKEN_DIM  # 912
 
 MODEL_KINDS = ("vit_lstm", "lstm_only", "vit_only")

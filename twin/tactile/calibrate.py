@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.config import atomic_write_text, config_to_dict, dumps_toml, load_config
+from twin.hand.spec import N_TAXELS
 from twin.tactile.transducer import (
     DEFAULT_CONFIG,
     CalibrationError,
@@ -32,7 +33,6 @@ from twin.tactile.transducer import (
 )
 from twin.tactile.xela import FrameError, parse_frame
 
-N_TAXELS = 368
 MIN_NOISE_FRAMES = 10
 FRAME_SUFFIXES = (".json", ".jsonl")  # xela_server frames, one per file or one per line
 TRIAL_SUFFIXES = (".h5",)

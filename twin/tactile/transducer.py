@@ -46,8 +46,8 @@ import numpy as np
 from twin.assets import asset_dir
 from twin.config import config_to_dict, load_config
 from twin.hand import HandSpec, load_hand
+from twin.hand.spec import N_TAXELS
 
-N_TAXELS = 368
 DEFAULT_CONFIG = "uskin_default.toml"
 AHEAD_SAMPLES = 32  # samples of noise / drift drawn ahead per block
 # drift innovation = (bits - UNIFORM_MID) * UNIFORM_SCALE for 16 uniform random bits: mean 0, variance 1

@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-N_TAXELS = 368
+from twin.hand.spec import N_TAXELS
+
 MAX_FRAME_BYTES = 1 << 20  # 1 MiB cap per message (a 368-taxel frame is about 21 kB)
 MAX_JSON_DEPTH = 16  # the format nests 3 deep (frame -> sensor -> list); deeper is not a frame
 MAX_INT_DIGITS = 40  # longer integer literals are refused before int() sees them
