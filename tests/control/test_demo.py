@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from twin.config import load_config, save_config
-from twin.control.demo import FINGERS, DemoConfig, ScriptedDemonstrator, object_yaw_deg
+from twin.control.demo import FINGERS, TICK_S, DemoConfig, ScriptedDemonstrator, object_yaw_deg
 from twin.control.evaluate import axis_error_deg, object_palm_distance_m
 from twin.control.tasks import evaluate_sim_trial, run_sim_trial
 
@@ -75,6 +75,34 @@ def test_demonstrator_is_deterministic_for_the_same_observations(hand):
     cmds2 = [again.act(o) for o in seen]
     np.testing.assert_array_equal(np.stack(cmds), np.stack(cmds2))
     assert np.isfinite(np.stack(cmds)).all()
+    assert_leader_bounded(np.stack(cmds), DemoConfig())
+
+
+def assert_leader_bounded(leader_rad: np.ndarray, cfg: DemoConfig) -> None:
+    """(T, 16) leader commands move at most ``leader_max_vel_rad_s`` and accelerate at most
+    ``leader_max_acc_rad_s2`` per joint (the first command starts from rest)."""
+    q = np.asarray(leader_rad, np.float64)
+    eps = np.finfo(leader_rad.dtype).eps * max(1.0, float(np.abs(q).max()))  # a trial file stores float32
+    v = np.diff(q, axis=0) / TICK_S
+    a = np.diff(v, axis=0) / TICK_S
+    assert np.abs(v).max() <= cfg.leader_max_vel_rad_s + 2 * eps / TICK_S, np.abs(v).max()
+    assert np.abs(a).max() <= cfg.leader_max_acc_rad_s2 + 4 * eps / TICK_S ** 2, np.abs(a).max()
+
+
+def test_the_leader_moves_like_a_hand_toward_a_far_target(hand):
+    # a target 1.2 rad away on every joint, reached at the speed bound without overshoot, then held still
+    cfg = DemoConfig()
+    ctrl = ScriptedDemonstrator(hand, cfg)
+    q0 = hand.clip_joints(np.zeros(16))
+    target = hand.clip_joints(q0 + 1.2)
+    out = np.stack([ctrl._smooth(target, q0) for _ in range(40)])
+    assert_leader_bounded(np.vstack([q0, q0, out]), cfg)  # from rest at q0
+    np.testing.assert_allclose(out[-1], target, atol=1e-12)
+    assert (np.abs(out - q0) <= np.abs(target - q0) + 1e-12).all()  # never past the target
+    v = np.abs(np.diff(out, axis=0)).max(axis=1) / TICK_S
+    assert v.max() == pytest.approx(cfg.leader_max_vel_rad_s)  # full speed on the way
+    unbounded = ScriptedDemonstrator(hand, DemoConfig(leader_max_vel_rad_s=0.0, leader_max_acc_rad_s2=0.0))
+    np.testing.assert_array_equal(unbounded._smooth(target, q0), target)  # 0 = unbounded: the plan as it is
 
 
 @pytest.mark.slow
@@ -87,8 +115,9 @@ def test_demonstrator_is_deterministic_for_the_same_observations(hand):
     ("pet_bottle_bag", 90.0),
 ])
 def test_demonstrator_succeeds(obj, yaw_deg):
-    s = run_sim_trial(obj, yaw_deg, 0, "demo").meta.success
-    assert s["success"], s
+    trial = run_sim_trial(obj, yaw_deg, 0, "demo")
+    assert trial.meta.success["success"], trial.meta.success
+    assert_leader_bounded(trial.leader_rad, DemoConfig())
 
 
 @pytest.mark.slow
@@ -97,10 +126,15 @@ def test_early_table_retract_fails():
     assert not s["held"] and not s["success"], s
 
 
+UNBOUNDED = {"leader_max_vel_rad_s": 0.0, "leader_max_acc_rad_s2": 0.0}  # the leader exactly as planned
+
+
 @contextmanager
 def _demo_episode(obj: str, yaw_deg: float | None, seed: int, ticks: int, **config):
     """The demonstrator (``DemoConfig(**config)``) run for ``ticks`` on a sim scene; yields (backend, controller,
-    episode result) with the backend still open."""
+    episode result) with the backend still open. The leader follows the plan unbounded unless ``config`` says
+    otherwise: these tests check the plan's mechanisms, on scenes where they show."""
+    config = {**UNBOUNDED, **config}
     from twin.backends.sim import SimBackend
     from twin.control.loop import run_episode
     from twin.control.tasks import build_scene
@@ -204,7 +238,7 @@ def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
     # (x 0.042 against 0.037 m for the bag, 0.038 against 0.020 m for the box) and held
     ok, x_pinch = {}, {}
     for x_min in (0.05, None):
-        trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"grasp_min_x_m": x_min}})
+        trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"grasp_min_x_m": x_min, **UNBOUNDED}})
         ok[x_min] = trial.meta.success["success"]
         log = trial.meta.extra["controller_log"]
         assert any("the thumb pushes it" in n for _, _, n in log) == (x_min is not None), log
@@ -243,3 +277,33 @@ def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
         turn[name] = yaws[112] - yaws[40]
     assert turn[str(rigid)] > 8.0, turn
     assert turn["pet_bottle_bag"] > 0.6 * turn[str(rigid)], turn
+
+
+def test_search_variants_are_reproducible_and_leave_the_first_try_as_given():
+    from twin.control.tasks import VARIANT_FIELDS, VARIANT_SPREAD, demo_variant
+
+    assert demo_variant({"lead_rad": 0.3}, 0, 7) == {"lead_rad": 0.3}
+    v = demo_variant({"lead_rad": 0.3}, 1, 7)
+    assert v == demo_variant({"lead_rad": 0.3}, 1, 7) != demo_variant({"lead_rad": 0.3}, 1, 8)
+    base = DemoConfig(lead_rad=0.3)
+    for name in VARIANT_FIELDS:
+        ratio = v[name] / getattr(base, name)
+        assert 1 - VARIANT_SPREAD <= ratio <= 1 + VARIANT_SPREAD and ratio != 1.0, (name, ratio)
+    DemoConfig(**v).validate()
+
+
+def test_a_search_reruns_a_failed_scene_and_the_trial_file_lists_the_attempts(tmp_path):
+    from twin.control.tasks import demo_variant, run_trial_task
+    from twin.data.collect import TrialTask
+    from twin.data.trial import read_meta
+
+    task = TrialTask(object="corrugated_box", orientation_deg=90.0, seed=3, options={"attempts": 2, "ticks": 8})
+    run_trial_task(task, tmp_path / task.filename())  # 8 ticks: no grasp, both attempts fail
+    meta = read_meta(tmp_path / task.filename())
+    tries = meta.extra["demo_attempts"]
+    assert [(t["attempt"], t["success"]) for t in tries] == [(0, False), (1, False)]
+    assert tries[0]["demo"] == {} and tries[1]["demo"] == pytest.approx(demo_variant(None, 1, 3))
+    assert meta.extra["controller_config"]["lead_rad"] == pytest.approx(tries[1]["demo"]["lead_rad"])  # the last run
+    assert not meta.success["success"]
+    with pytest.raises(ValueError, match="attempts"):
+        run_sim_trial("corrugated_box", 90.0, 3, "hold", ticks=2, options={"attempts": 2})

@@ -65,3 +65,16 @@ def test_a_bad_object_file_is_one_error_naming_the_file_and_field(tmp_path, twin
             assert p.returncode != 0, (verb, obj)
             assert all(w in p.stderr for w in words) and "Traceback" not in p.stderr, (verb, p.stderr)
     assert not (tmp_path / "ev").exists() and not (tmp_path / "c").exists()  # nothing was run or written
+
+
+def test_eval_runs_the_seeds_asked_for_and_tables_a_search_by_try(tmp_path, twin_cli):
+    out = twin_cli("eval", "--objects", "stuffed_apple", "--seeds", "2", "--first-seed", "7", "--ticks", "5",
+                   "--attempts", "2", "--out", "ev", cwd=tmp_path).stdout
+    files = sorted((tmp_path / "ev" / "trials").glob("*.h5"))
+    assert [read_trial(p).meta.seed for p in files] == [7, 8]
+    for p in files:  # 5 ticks grasp nothing: both tries ran and failed
+        assert [t["success"] for t in read_trial(p).meta.extra["demo_attempts"]] == [False, False]
+    assert "first try:" in out and "search, up to 2 attempts:" in out
+    for stem in ("success_demo_first_try", "success_demo"):
+        with open(tmp_path / "ev" / f"{stem}.csv") as f:
+            assert [(row["object"], row["success"]) for row in csv.DictReader(f)] == [("stuffed_apple", "0")] * 2

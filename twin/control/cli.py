@@ -54,7 +54,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--orientations", nargs="+", type=ORIENTATION, default=[45.0, 90.0, 135.0],
                    help="0..180 deg, for long objects; short objects use one pose")
     e.add_argument("--seeds", type=number_in(int, 1), default=5, help="trials per object × orientation, >= 1")
+    e.add_argument("--first-seed", type=SEED, default=0,
+                   help="seeds run from this one (default 0): evaluate on seeds no tuning has seen")
     e.add_argument("--ticks", type=TICKS, default=None, help="control ticks per trial, >= 1 (default 630)")
+    e.add_argument("--attempts", type=number_in(int, 1), default=1,
+                   help="demo: search, rerunning a failed scene with up to this many variants in all (default 1); "
+                        "tables for the first try and for the search")
     e.add_argument("--workers", type=WORKERS, default=1, help="local worker processes (0 = in-process)")
     e.add_argument("--ray", default=None, help="Ray address (or 'auto')")
     e.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
@@ -242,6 +247,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         opts["checkpoint"] = str(args.checkpoint)
     if args.ticks:
         opts["ticks"] = args.ticks
+    if args.attempts > 1:
+        if args.controller != "demo":
+            raise UsageError("--attempts", f"a search needs --controller demo, got {args.controller!r}")
+        opts["attempts"] = args.attempts
     demo = load_demo_config_arg(args.demo_config, args.controller, "eval") if args.demo_config else None
     if demo is not None:
         from twin.config import config_to_dict
@@ -257,7 +266,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         long_of[label] = spec.long
         orients = args.orientations if spec.long else [SHORT_OBJECT_YAW_DEG]
         for o in orients:
-            for s in range(args.seeds):
+            for s in range(args.first_seed, args.first_seed + args.seeds):
                 tasks.append(TrialTask(object=label, orientation_deg=float(o), seed=s, controller=args.controller,
                                        options=dict(opts), object_toml=text))
     if demo is not None:
@@ -266,17 +275,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
         save_config(demo, args.out / "demo_config.toml")
     trial_dir = args.out / "trials"
     report = collect(tasks, trial_dir, workers=args.workers, ray_address=args.ray, progress=True)
-    records = []
+    records, first = [], []
     for t in tasks:
         p = trial_dir / t.filename()
         if not p.exists():
             continue
         m = read_meta(p)
-        records.append(EvalRecord(args.controller, t.object, t.orientation_deg if long_of[t.object] else None,
-                                  bool(m.success.get("success", False))))
-    csv_path, md_path = write_tables(records, args.out, stem=f"success_{args.controller}")
-    header, rows = success_table(records)
-    print(table_markdown(header, rows))
+        orient = t.orientation_deg if long_of[t.object] else None
+        records.append(EvalRecord(args.controller, t.object, orient, bool(m.success.get("success", False))))
+        tries = m.extra.get("demo_attempts")
+        first.append(EvalRecord(args.controller, t.object, orient,
+                                bool(tries[0]["success"]) if tries else records[-1].success))
+    tables = [("", records)]
+    if args.attempts > 1:
+        tables = [("first try", first), (f"search, up to {args.attempts} attempts", records)]
+    for i, (what, recs) in enumerate(tables):
+        stem = f"success_{args.controller}" + ("_first_try" if what == "first try" else "")
+        csv_path, md_path = write_tables(recs, args.out, stem=stem)
+        header, rows = success_table(recs)
+        if what:
+            print(f"{what}:")
+        print(table_markdown(header, rows))
+        print(f"wrote {csv_path} and {md_path}")
     print(report.format())
-    print(f"wrote {csv_path} and {md_path}")
     return 0

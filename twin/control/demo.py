@@ -47,6 +47,12 @@ weak force"), but the full grasp squeeze (``soft_grasp_scale``, and a deeper fin
 ``off_centre_squeeze_m`` for a long one pinched off its centre): "in all cases, the object is firmly
 grasped by all fingers".
 
+The leader moves as a person's hand in a data glove does (the paper's leader): whatever the plan asks,
+each joint of the command moves at most ``leader_max_vel_rad_s`` (4 rad/s) and changes speed by at
+most ``leader_max_acc_rad_s2`` (40 rad/s^2), braking to stop on its target. A plan's jumps (a pull's
+lead, the squeeze) become ramps of a few ticks that a model can learn to predict; before, the command
+jumped by up to 1 rad in one 20 Hz tick.
+
 Deterministic: the output is a function of the observation sequence and ``reset(info)`` only.
 Never imports PyBullet.
 """
@@ -68,6 +74,7 @@ from twin.hand.kinematics import TIP_LINKS, kinematics
 from twin.hand.spec import FINGER_JOINTS, HandSpec
 
 FINGERS = ("index", "middle", "ring")
+TICK_S = 0.05  # the demonstrator's tick (20 Hz); its timings are counted in these
 THUMB_IK_SEEDS = ((1.0, 0.6, 0.8, 0.8), (1.3, 0.3, 0.5, 0.5))  # swung-in thumb poses (rad) that seed its IK
 
 
@@ -180,6 +187,10 @@ class DemoConfig:
                                          # DRAG, but "firmly grasped by all fingers"; a soft object yields, so it needs
                                          # a deeper overshoot (pinch: sponge + bag 90° 6/10 at 1.0, see #6 note)
     palm_pose_is_inertial: bool = False  # observation palm_pose is the palm's COM frame (see report)
+    # --- the leader as a person moves it (the paper's leader is a hand in a data glove: it moves smoothly)
+    leader_max_vel_rad_s: float = 4.0           # per joint (0 = unbounded); a human finger joint reaches ~5-10 rad/s at most in a
+                                                # fast grasp, a glove operator dragging an object moves slower
+    leader_max_acc_rad_s2: float = 40.0         # per joint (0 = unbounded); full speed from rest in 0.1 s (2 ticks)
 
     def validate(self) -> None:
         if self.settle_max_ticks < 0:
@@ -195,6 +206,10 @@ class DemoConfig:
             raise ValueError("align_tol_deg must be in (0, 45)")
         if not 0 < self.soft_grasp_scale <= 2:
             raise ValueError("soft_grasp_scale must be in (0, 2]")
+        for name in ("leader_max_vel_rad_s", "leader_max_acc_rad_s2"):
+            v = getattr(self, name)
+            if not v >= 0:  # NaN fails too
+                raise ValueError(f"{name} must be >= 0 (0 = unbounded)")
         if self.lead_rad <= 0 or not 0 < self.soft_lead_scale <= 1:
             raise ValueError("lead_rad must be > 0 and soft_lead_scale in (0, 1]")
         if self.soft_time_scale < 1:
@@ -225,6 +240,15 @@ class _Segment:
         s = 1.0 if self.t1 <= self.t0 else min(1.0, max(0.0, (t - self.t0) / (self.t1 - self.t0)))
         s = s * s * (3 - 2 * s)
         return self.q0 + s * (self.q1 - self.q0)
+
+
+def _braking_speed(dist: np.ndarray, amax: float) -> np.ndarray:
+    """The largest per-tick step (rad) from which steps shrinking by ``amax`` each tick stop within ``dist``:
+    n steps of n*amax, (n-1)*amax, ... cover amax*n(n+1)/2."""
+    if not np.isfinite(amax):
+        return np.full_like(dist, np.inf)
+    n = np.floor((np.sqrt(1.0 + 8.0 * dist / amax) - 1.0) / 2.0)
+    return np.maximum(n * amax, np.minimum(dist, amax))
 
 
 @lru_cache(maxsize=4)
@@ -280,6 +304,8 @@ class ScriptedDemonstrator:
         self._positions: deque[np.ndarray] = deque(maxlen=self.config.settle_wait_ticks + 1)
         self._rest_z: float | None = None  # object height (m) at the first observation, at rest on the table
         self._waited = 0  # ticks waited so far for the object to settle before the next drag-phase step
+        self._leader: np.ndarray | None = None  # (16,) rad: the last leader command sent
+        self._leader_vel = np.zeros(16)  # (16,) rad per tick: its last step
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -297,9 +323,29 @@ class ScriptedDemonstrator:
         if seg.squeeze is not None:
             ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
             cmd = target + ramp * seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
-        cmd = self.spec.clip_joints(cmd)
+        cmd = self._smooth(self.spec.clip_joints(cmd), q)
         self.tick += 1
         return cmd
+
+    def _smooth(self, cmd: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The planned leader ``cmd`` (16,) rad as a person's hand follows it: each joint moves toward it
+        at most ``leader_max_vel_rad_s`` fast and changes its speed by at most ``leader_max_acc_rad_s2``,
+        braking so it can stop on the target (time-optimal within the bounds). Starts at rest at ``q``."""
+        c = self.config
+        if self._leader is None:
+            self._leader = np.asarray(q, dtype=np.float64).copy()
+        vmax = c.leader_max_vel_rad_s * TICK_S if c.leader_max_vel_rad_s > 0 else np.inf
+        amax = c.leader_max_acc_rad_s2 * TICK_S * TICK_S if c.leader_max_acc_rad_s2 > 0 else np.inf
+        e = cmd - self._leader
+        # the fastest step from which the joint can still brake to rest on the target (per tick)
+        v_des = np.sign(e) * np.minimum(np.minimum(np.abs(e), vmax), _braking_speed(np.abs(e), amax))
+        v_prev = self._leader_vel
+        v = np.clip(np.clip(v_des, v_prev - amax, v_prev + amax), -vmax, vmax)
+        lo, hi = self.spec.lower_rad - self._leader, self.spec.upper_rad - self._leader
+        v = np.clip(v, np.maximum(lo, v_prev - amax), np.minimum(hi, v_prev + amax))  # a limit stops it hard
+        self._leader_vel = v
+        self._leader = np.where(v == e, cmd, self._leader + v)  # within the bounds: the plan exactly
+        return self._leader.copy()
 
     # ------------------------------------------------------------------ scene
     def _read_scene(self, obs: Observation) -> None:

@@ -63,17 +63,66 @@ def build_scene(object_name: str, orientation_deg: float | None, seed: int, opti
     return config_from_dict(SceneConfig, base, f"scene of {object_name}")
 
 
+# DemoConfig fields a search attempt varies (geometry, force, tolerances), each by up to +-VARIANT_SPREAD
+VARIANT_FIELDS = ("hook_clearance_m", "hook_height_m", "align_pull_length_m", "thumb_push_m", "drag_end_x_m",
+                  "lead_rad", "finger_squeeze_m", "thumb_squeeze_m", "thumb_gap_m", "align_tol_deg")
+VARIANT_SPREAD = 0.2
+
+
+def demo_variant(demo: dict[str, Any] | None, attempt: int, seed: int) -> dict[str, Any]:
+    """The DemoConfig overrides of search attempt ``attempt`` on the scene of ``seed``: attempt 0 is ``demo``
+    unchanged; a later one scales each of ``VARIANT_FIELDS`` by a factor in 1 +- VARIANT_SPREAD drawn from
+    an RNG of (seed, attempt), so a search is reproducible from its seed."""
+    from twin.config import config_from_dict, config_to_dict
+    from twin.control.demo import DemoConfig
+
+    base = config_to_dict(config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
+    if attempt == 0:
+        return dict(demo or {})
+    rng = np.random.default_rng([int(seed), int(attempt), 0x5EA4C])
+    out = dict(demo or {})
+    for name in VARIANT_FIELDS:
+        out[name] = float(base[name]) * float(rng.uniform(1 - VARIANT_SPREAD, 1 + VARIANT_SPREAD))
+    return out
+
+
 def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, controller: str = "demo", *,
                   ticks: int = PAPER_TRIAL_TICKS, evaluate: bool = True, options: dict[str, Any] | None = None,
                   progress: bool = False, early_table_retract_tick: int | None = None):
     """Run one sim trial; returns the Trial with ``meta.success`` filled (when ``evaluate``).
 
     ``options``: ``backend`` and ``scene`` (field overrides), ``demo`` (DemoConfig field overrides),
-    ``checkpoint``, ``trial``, ``closed_loop_ratio``."""
+    ``checkpoint``, ``trial``, ``closed_loop_ratio``, ``attempts`` (demo only: a search that reruns the
+    same scene with ``demo_variant`` 1, 2, ... until one succeeds, at most this many runs in all; the trial
+    returned is the first success, or the last run, and ``meta.extra["demo_attempts"]`` lists each run's
+    overrides and result)."""
+    options = dict(options or {})
+    attempts = int(options.pop("attempts", 1))
+    if attempts < 1:
+        raise ValueError(f"attempts must be >= 1, got {attempts}")
+    if attempts > 1 and (controller != "demo" or not evaluate):
+        raise ValueError("a search (attempts > 1) needs the demo controller and the success evaluation")
+    if attempts == 1:
+        return _run_sim_trial(object_name, orientation_deg, seed, controller, ticks=ticks, evaluate=evaluate,
+                              options=options, progress=progress, early_table_retract_tick=early_table_retract_tick)
+    record = []
+    for k in range(attempts):
+        opts = dict(options, demo=demo_variant(options.get("demo"), k, seed))
+        trial = _run_sim_trial(object_name, orientation_deg, seed, controller, ticks=ticks, evaluate=True,
+                               options=opts, progress=progress, early_table_retract_tick=early_table_retract_tick)
+        ok = bool(trial.meta.success.get("success", False))
+        record.append({"attempt": k, "success": ok, "demo": opts["demo"]})
+        if ok:
+            break
+    trial.meta.extra["demo_attempts"] = record
+    return trial
+
+
+def _run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, controller: str, *, ticks: int,
+                   evaluate: bool, options: dict[str, Any], progress: bool, early_table_retract_tick: int | None):
     from twin.backends.sim import SimBackend, SimBackendConfig
     from twin.config import config_from_dict
 
-    options = dict(options or {})
     cfg = config_from_dict(SimBackendConfig, options.get("backend", {}), "backend options")
     scene = build_scene(object_name, orientation_deg, seed, options)
     with SimBackend(cfg) as backend:
