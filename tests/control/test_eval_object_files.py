@@ -78,3 +78,15 @@ def test_eval_runs_the_seeds_asked_for_and_tables_a_search_by_try(tmp_path, twin
     for stem in ("success_demo_first_try", "success_demo"):
         with open(tmp_path / "ev" / f"{stem}.csv") as f:
             assert [(row["object"], row["success"]) for row in csv.DictReader(f)] == [("stuffed_apple", "0")] * 2
+
+
+def test_eval_table_runs_the_papers_conditions(tmp_path, twin_cli):
+    from twin.control.cli import PAPER_TABLES
+
+    twin_cli("eval", "--table", "III", "--seeds", "1", "--ticks", "1", "--out", "t3", cwd=tmp_path)
+    with open(tmp_path / "t3" / "success_demo.csv") as f:
+        rows = [(r["object"], float(r["orientation_deg"])) for r in csv.DictReader(f)]
+    assert rows == [("corrugated_box", o) for o in (45.0, 68.0, 90.0, 113.0, 135.0)]  # 68° and 113°: untrained
+    conditions, n = PAPER_TABLES["V"]
+    assert n == 4 and dict(conditions)["cup"] == (45.0, 90.0, 135.0)  # a short object turned, as in the paper
+    assert sum(len(o) if o else 1 for _, o in PAPER_TABLES["II"][0]) == 8 and PAPER_TABLES["II"][1] == 5

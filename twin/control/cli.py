@@ -51,9 +51,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--closed-loop-ratio", type=RATIO, default=0.5, help="policy: 0..1 (default 0.5)")
     e.add_argument("--objects", nargs="+", default=None, metavar="NAME|FILE.toml",
                    help="shipped names or object files (objects/*.toml format); default: the 4 trained objects")
-    e.add_argument("--orientations", nargs="+", type=ORIENTATION, default=[45.0, 90.0, 135.0],
+    e.add_argument("--orientations", nargs="+", type=ORIENTATION, default=None,
                    help="0..180 deg, for long objects; short objects use one pose")
-    e.add_argument("--seeds", type=number_in(int, 1), default=5, help="trials per object × orientation, >= 1")
+    e.add_argument("--table", choices=sorted(PAPER_TABLES), default=None,
+                   help="the objects, orientations and trials per condition of the paper's Table II (trained "
+                        "objects), III (box at 45-135°), IV (untrained objects of known shape) or V (irregular)")
+    e.add_argument("--seeds", type=number_in(int, 1), default=None,
+                   help="trials per object × orientation, >= 1 (default 5, or the --table's count)")
     e.add_argument("--first-seed", type=SEED, default=0,
                    help="seeds run from this one (default 0): evaluate on seeds no tuning has seen")
     e.add_argument("--ticks", type=TICKS, default=None, help="control ticks per trial, >= 1 (default 630)")
@@ -230,13 +234,34 @@ def _latest_sim_trial() -> Path | None:
 
 TRAINED_OBJECTS = ("corrugated_box", "pet_bottle_bag", "stuffed_apple", "sponge")
 SHORT_OBJECT_YAW_DEG = 90.0  # short objects are trained and tested at one pose (as in twin collect --paper)
+_PAPER_YAWS = (45.0, 90.0, 135.0)
+# The paper's evaluation tables: ((object, orientations (deg) or None = the one pose), ...), trials per condition
+PAPER_TABLES: dict[str, tuple[tuple[tuple[str, tuple[float, ...] | None], ...], int]] = {
+    "II": ((("corrugated_box", _PAPER_YAWS), ("pet_bottle_bag", _PAPER_YAWS), ("stuffed_apple", None),
+            ("sponge", None)), 5),
+    "III": ((("corrugated_box", (45.0, 68.0, 90.0, 113.0, 135.0)),), 5),
+    "IV": ((("bottle_can", _PAPER_YAWS), ("long_sponge", _PAPER_YAWS), ("large_ball", None), ("stuffed_dice", None)),
+           4),
+    "V": ((("slipper", _PAPER_YAWS), ("cup", _PAPER_YAWS), ("stuffed_animal", _PAPER_YAWS),
+           ("duck_figure", _PAPER_YAWS)), 4),
+}
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     if args.controller == "replay":
         raise UsageError("--controller", "replay has no trial file per task in eval; expected demo, hold or policy")
     check_controller_args(args, args.controller)
-    objects = [object_arg(o, "--objects") for o in args.objects or TRAINED_OBJECTS]
+    plan: dict[str, tuple[float, ...] | None] = {}  # object -> orientations (None: long ones all, short one pose)
+    if args.table:
+        if args.objects or args.orientations:
+            raise UsageError("--table", f"Table {args.table} fixes the objects and orientations; drop "
+                                        "--objects/--orientations")
+        conditions, per_condition = PAPER_TABLES[args.table]
+        plan = dict(conditions)
+        args.seeds = args.seeds or per_condition
+    objects = [object_arg(o, "--objects") for o in plan or args.objects or TRAINED_OBJECTS]
+    orientations = args.orientations or list(_PAPER_YAWS)
+    args.seeds = args.seeds or 5
     from twin.control.evaluate import EvalRecord, success_table, table_markdown, write_tables
     from twin.data.collect import TrialTask, collect, object_entry
     from twin.data.trial import read_meta
@@ -257,14 +282,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         opts["demo"] = config_to_dict(demo)
     tasks = []
-    long_of: dict[str, bool] = {}
+    yaw_columns: dict[str, bool] = {}
     for obj in objects:
         spec = load_object_spec(obj)  # a bad name or object file: one error naming it, before any trial runs
         label, text = object_entry(obj)
-        if label in long_of:
+        if label in yaw_columns:
             raise UsageError("--objects", f"{obj!r} gives the label {label!r} twice (rename the file)")
-        long_of[label] = spec.long
-        orients = args.orientations if spec.long else [SHORT_OBJECT_YAW_DEG]
+        yaw_columns[label] = spec.long
+        given = plan.get(obj)
+        orients = list(given) if given else (orientations if spec.long else [SHORT_OBJECT_YAW_DEG])
+        if given:
+            yaw_columns[label] = True  # a table's orientations are columns, short objects' too (Table V)
         for o in orients:
             for s in range(args.first_seed, args.first_seed + args.seeds):
                 tasks.append(TrialTask(object=label, orientation_deg=float(o), seed=s, controller=args.controller,
@@ -281,7 +309,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if not p.exists():
             continue
         m = read_meta(p)
-        orient = t.orientation_deg if long_of[t.object] else None
+        orient = t.orientation_deg if yaw_columns[t.object] else None
         records.append(EvalRecord(args.controller, t.object, orient, bool(m.success.get("success", False))))
         tries = m.extra.get("demo_attempts")
         first.append(EvalRecord(args.controller, t.object, orient,
