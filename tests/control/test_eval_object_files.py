@@ -7,6 +7,8 @@ import csv
 import re
 from pathlib import Path
 
+import pytest
+
 from twin.data.trial import read_trial
 from twin.render.scene import load_object_visual
 
@@ -90,3 +92,29 @@ def test_eval_table_runs_the_papers_conditions(tmp_path, twin_cli):
     conditions, n = PAPER_TABLES["V"]
     assert n == 4 and dict(conditions)["cup"] == (45.0, 90.0, 135.0)  # a short object turned, as in the paper
     assert sum(len(o) if o else 1 for _, o in PAPER_TABLES["II"][0]) == 8 and PAPER_TABLES["II"][1] == 5
+
+
+def test_open_loop_replay_sends_the_most_similar_successful_training_trial(tmp_path, twin_cli):
+    from twin.control.replay import ReplayCandidate, most_similar_trial
+
+    def cand(name, long, size, yaw, seed=0, success=True):
+        return ReplayCandidate(Path(f"{name}_{yaw:g}_{seed}.h5"), name, long, size, yaw, seed, success)
+
+    pool = [cand("corrugated_box", True, (0.2, 0.06, 0.05), 45.0), cand("corrugated_box", True, (0.2, 0.06, 0.05), 90.0),
+            cand("pet_bottle_bag", True, (0.22, 0.07, 0.07), 90.0),
+            cand("corrugated_box", True, (0.2, 0.06, 0.05), 90.0, seed=1, success=False),
+            cand("stuffed_apple", False, (0.07, 0.07, 0.07), 90.0)]
+    # a 0.21 x 0.065 x 0.055 long object at 80°: the box (nearer in size), at 90° (nearer in yaw), seed 0
+    assert most_similar_trial(True, (0.21, 0.065, 0.055), 80.0, pool) == pool[1]
+    assert most_similar_trial(False, (0.08, 0.08, 0.08), 45.0, pool).object == "stuffed_apple"
+    with pytest.raises(ValueError, match="short"):
+        most_similar_trial(False, (0.08, 0.08, 0.08), 45.0, pool[:4])
+    # end to end: a never-evaluated (so not failed) training trial of a short object replayed on another one
+    twin_cli("collect", "--objects", "stuffed_apple", "--seeds", "1", "--out", "train", "--workers", "1",
+             "--option", "ticks=3", "--option", "evaluate=false", "--no-progress", cwd=tmp_path)
+    twin_cli("eval", "--controller", "replay", "--replay-from", "train", "--objects", "stuffed_dice",
+             "--seeds", "1", "--first-seed", "5", "--ticks", "3", "--out", "ev", cwd=tmp_path)
+    (done,) = (tmp_path / "ev" / "trials").glob("*.h5")
+    meta = read_trial(done).meta
+    (src,) = (tmp_path / "train").glob("*.h5")
+    assert meta.controller == "replay" and Path(meta.extra["replayed_trial"]).name == src.name

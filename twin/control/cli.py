@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -68,6 +69,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--ray", default=None, help="Ray address (or 'auto')")
     e.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
                    help="demonstrator settings (--controller demo); a copy is saved in --out")
+    e.add_argument("--replay-from", type=Path, default=None, metavar="DIR",
+                   help="--controller replay: training trial files; each scene replays the most similar "
+                        "successful one open loop (same kind of object, nearest size, nearest orientation)")
     e.add_argument("--out", type=Path, default=Path("eval"))
     e.set_defaults(func=cmd_eval)
 
@@ -247,10 +251,34 @@ PAPER_TABLES: dict[str, tuple[tuple[tuple[str, tuple[float, ...] | None], ...], 
 }
 
 
+def _replay_candidates(folder: Path) -> list:
+    """The trial files under ``folder`` as open-loop replay candidates (their objects' kind and size)."""
+    from twin.control.replay import ReplayCandidate
+    from twin.data.dataset import find_trials
+    from twin.data.trial import read_meta
+    from twin.sim.objects import load_object_spec, object_file
+
+    if not folder.is_dir():
+        raise UsageError("--replay-from", f"{folder}: no such folder")
+    out = []
+    for path in find_trials(folder):
+        m = read_meta(path)
+        text = m.extra.get("object_toml", "")
+        with object_file(text, m.object) if text else contextlib.nullcontext(m.object) as obj:
+            spec = load_object_spec(obj)
+        ok = m.success.get("success") if m.success else None
+        out.append(ReplayCandidate(path=path, object=m.object, long=spec.long, size_m=tuple(spec.size_m),
+                                   orientation_deg=float(m.orientation_deg), seed=int(m.seed),
+                                   success=None if ok is None else bool(ok)))
+    return out
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
-    if args.controller == "replay":
-        raise UsageError("--controller", "replay has no trial file per task in eval; expected demo, hold or policy")
+    if (args.controller == "replay") != (args.replay_from is not None):
+        raise UsageError("--replay-from", "open-loop replay needs training trials to choose from (--controller "
+                                          "replay --replay-from DIR), and only replay takes them")
     check_controller_args(args, args.controller)
+    replay_pool = _replay_candidates(args.replay_from) if args.replay_from else None
     plan: dict[str, tuple[float, ...] | None] = {}  # object -> orientations (None: long ones all, short one pose)
     if args.table:
         if args.objects or args.orientations:
@@ -294,9 +322,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if given:
             yaw_columns[label] = True  # a table's orientations are columns, short objects' too (Table V)
         for o in orients:
+            task_opts = dict(opts)
+            if replay_pool is not None:
+                from twin.control.replay import most_similar_trial
+
+                try:
+                    task_opts["trial"] = str(most_similar_trial(spec.long, spec.size_m, float(o), replay_pool).path)
+                except ValueError as exc:
+                    raise UsageError("--replay-from", f"{args.replay_from}: {exc} for {label}") from None
             for s in range(args.first_seed, args.first_seed + args.seeds):
                 tasks.append(TrialTask(object=label, orientation_deg=float(o), seed=s, controller=args.controller,
-                                       options=dict(opts), object_toml=text))
+                                       options=dict(task_opts), object_toml=text))
     if demo is not None:
         from twin.config import save_config
 

@@ -137,6 +137,8 @@ def _run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, c
                     backend.retract_table()
         result = run_episode(backend, ctrl, ticks, seed=seed, scene=scene, progress=progress, on_tick=on_tick)
         trial = result.trial
+        if controller == "replay":
+            trial.meta.extra["replayed_trial"] = str(options["trial"])  # what open-loop replay sent
         if evaluate:
             trial.meta.success = evaluate_sim_trial(backend, trial, object_name)
     return trial
