@@ -89,7 +89,9 @@ def register_configs(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("configs", help="list the shipped configs (training, objects, calibration) and where they live",
                        description="Shipped configs are found by name or by path: `--config vit_lstm` and "
                                    "`--config training/vit_lstm.toml` are the same file, also outside the checkout.")
-    p.add_argument("kind", nargs="?", choices=["training", "objects", "calibration"], help="one kind only")
+    from twin.assets import CONFIG_KINDS
+
+    p.add_argument("kind", nargs="?", choices=CONFIG_KINDS, help="one kind only")
     p.set_defaults(func=_cmd_configs)
 
 

@@ -76,9 +76,9 @@ def demo_variant(demo: dict[str, Any] | None, attempt: int, seed: int) -> dict[s
     from twin.config import config_from_dict, config_to_dict
     from twin.control.demo import DemoConfig
 
-    base = config_to_dict(config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
     if attempt == 0:
         return dict(demo or {})
+    base = config_to_dict(config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
     rng = np.random.default_rng([int(seed), int(attempt), 0x5EA4C])
     out = dict(demo or {})
     for name in VARIANT_FIELDS:

@@ -76,47 +76,28 @@ def stage_times(trial, n: int) -> dict:
 
     from twin.hand import load_hand
     from twin.render.config import RenderConfig
-    from twin.render.frames import FrameRenderer, PANEL_RGB
-    from twin.render.taxel_map import taxel_forces_N
+    from twin.render.frames import FrameRenderer
     from twin.render.video import Mp4Writer
 
     cfg = RenderConfig(workers=1, progress=False)
     out: dict = {}
-    frames = []
     for key, c in (("view", cfg), ("view_full_res", replace(cfg, view_scale=1.0))):
         r = FrameRenderer(trial, load_hand(), c)
         try:
-            cam, (_, _, w, h) = c.cameras[0], r.layout.tiles[0]
             r.render(0)  # warm
-            t_view = t_glyph = t_over = 0.0
-            for t in range(n):
-                t0 = time.perf_counter()
-                r.scene.set_tick(t)
-                ci = r._camera(cam, w, h)
-                t1 = time.perf_counter()
-                forces = taxel_forces_N(trial.tactile_counts[t], r.baseline)
-                tile = np.ascontiguousarray(ci.rgb)
-                r._draw_glyphs(tile, ci, cam, r.scene.taxel_world_m(), forces)
-                t2 = time.perf_counter()
-                img = np.empty((r.layout.height, r.layout.width, 3), np.uint8)
-                img[:] = PANEL_RGB
-                r._draw_taxel_panel(img, forces)
-                r._draw_joints(img, t)
-                r._draw_text(img, t)
-                t3 = time.perf_counter()
-                t_view, t_glyph, t_over = t_view + t1 - t0, t_glyph + t2 - t1, t_over + t3 - t2
-                if key == "view":
-                    frames.append(r.render(t))
+            r.stage_s = dict.fromkeys(r.stage_s, 0.0)
+            frames = [r.render(t) for t in range(n)]
         finally:
             r.close()
-        out[f"stage_ms_{key}"] = round(1e3 * t_view / n, 2)
+        out[f"stage_ms_{key}"] = round(1e3 * r.stage_s["view"] / n, 2)
         if key == "view":
-            out["stage_ms_glyphs"] = round(1e3 * t_glyph / n, 2)
-            out["stage_ms_overlays"] = round(1e3 * t_over / n, 2)
+            out["stage_ms_glyphs"] = round(1e3 * r.stage_s["glyphs"] / n, 2)
+            out["stage_ms_overlays"] = round(1e3 * r.stage_s["overlays"] / n, 2)
+            encoded = frames  # the frames of the configured view_scale
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         w = Mp4Writer(Path(d) / "enc.mp4", cfg.width, cfg.height, 20.0, crf=cfg.crf, preset=cfg.preset)
-        for f in frames:
+        for f in encoded:
             w.write(f)
         w.close()
         out["stage_ms_encode"] = round(1e3 * (time.perf_counter() - t0) / n, 2)

@@ -19,6 +19,7 @@ strip 640 x 120). With ``overlays=False`` the 3-D view fills the frame.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,6 +152,7 @@ class FrameRenderer:
         self.baseline = taxel_baseline(trial.tactile_counts, config.baseline)
         lo, hi = np.asarray(hand.lower_rad, float), np.asarray(hand.upper_rad, float)
         self._lo, self._span = lo, np.maximum(hi - lo, 1e-6)
+        self.stage_s = {"view": 0.0, "glyphs": 0.0, "overlays": 0.0}  # seconds spent in render(), summed
 
     @property
     def warnings(self) -> list[str]:
@@ -161,24 +163,34 @@ class FrameRenderer:
 
     # ------------------------------------------------------------------ frame
     def render(self, t: int) -> np.ndarray:
-        """Frame of tick ``t``: (H, W, 3) uint8 RGB."""
+        """Frame of tick ``t``: (H, W, 3) uint8 RGB. Adds the seconds its stages took to ``stage_s``:
+        ``view`` (scene update and cameras), ``glyphs`` (taxels drawn on the hand), ``overlays``."""
         cfg, lay = self.config, self.layout
+        t0 = time.perf_counter()
         img = np.empty((lay.height, lay.width, 3), np.uint8)
         img[:] = PANEL_RGB
         forces = taxel_forces_N(self.trial.tactile_counts[t], self.baseline)
         self.scene.set_tick(t)
         taxels_w = self.scene.taxel_world_m() if cfg.hand_glyphs else None
+        glyphs_s = 0.0
         for cam, (x, y, w, h) in zip(cfg.cameras, lay.tiles):
             ci = self._camera(cam, w, h)
             tile = ci.rgb
             if taxels_w is not None:
+                t1 = time.perf_counter()
                 tile = np.ascontiguousarray(tile)
                 self._draw_glyphs(tile, ci, cam, taxels_w, forces)
+                glyphs_s += time.perf_counter() - t1
             img[y:y + h, x:x + w] = tile
+        t2 = time.perf_counter()
         if cfg.overlays:
             self._draw_taxel_panel(img, forces)
             self._draw_joints(img, t)
             self._draw_text(img, t)
+        st = self.stage_s
+        st["view"] += t2 - t0 - glyphs_s
+        st["glyphs"] += glyphs_s
+        st["overlays"] += time.perf_counter() - t2
         return img
 
     def _camera(self, cam, w: int, h: int):
