@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -256,15 +255,14 @@ def _replay_candidates(folder: Path) -> list:
     from twin.control.replay import ReplayCandidate
     from twin.data.dataset import find_trials
     from twin.data.trial import read_meta
-    from twin.sim.objects import load_object_spec, object_file
+    from twin.sim.objects import load_object_spec, object_source
 
     if not folder.is_dir():
         raise UsageError("--replay-from", f"{folder}: no such folder")
     out = []
     for path in find_trials(folder):
         m = read_meta(path)
-        text = m.extra.get("object_toml", "")
-        with object_file(text, m.object) if text else contextlib.nullcontext(m.object) as obj:
+        with object_source(m.object, m.extra.get("object_toml", "")) as obj:
             spec = load_object_spec(obj)
         ok = m.success.get("success") if m.success else None
         out.append(ReplayCandidate(path=path, object=m.object, long=spec.long, size_m=tuple(spec.size_m),

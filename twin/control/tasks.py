@@ -4,7 +4,6 @@
 """
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 from typing import Any
@@ -159,11 +158,11 @@ def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
     ``options``; writes one trial file atomically to ``out_path`` and returns a summary."""
     from twin.data.trial import write_trial
 
-    from twin.sim.objects import object_file
+    from twin.sim.objects import object_source
 
     opts = dict(getattr(task, "options", {}) or {})
     text = getattr(task, "object_toml", "")  # an object file of the user's travels as text: run it from a copy
-    with (object_file(text, task.object) if text else contextlib.nullcontext(task.object)) as obj:
+    with object_source(task.object, text) as obj:
         trial = run_sim_trial(str(obj), task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
                               ticks=int(opts.pop("ticks", PAPER_TRIAL_TICKS)), evaluate=bool(opts.pop("evaluate", True)),
                               options=opts)

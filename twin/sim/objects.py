@@ -238,6 +238,18 @@ def object_file(object_toml: str, name: str = "object") -> Iterator[Path]:
         yield path
 
 
+@contextlib.contextmanager
+def object_source(name: str, object_toml: str = "") -> Iterator[str | Path]:
+    """What a scene or :func:`load_object_spec` takes for an object a trial or task names: the shipped
+    ``name`` itself, or, when it carries its file's text, that text as a temporary file
+    (:func:`object_file`)."""
+    if not object_toml:
+        yield name
+        return
+    with object_file(object_toml, name) as path:
+        yield path
+
+
 def load_object_spec(name_or_path: str | os.PathLike) -> ObjectSpec:
     """Load and validate one object (a shipped name such as ``"sponge"`` or a path to a TOML file)."""
     s = str(name_or_path)
