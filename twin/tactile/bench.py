@@ -4,6 +4,10 @@ Both are measured in the same run on the same scene. The physics tick is ``SUBST
 steps (here 240 Hz physics and a 20 Hz control tick, one sensor sample per tick, as in the paper logs; the
 World sets its own ``substeps_per_tick``). The emulation is everything a sample costs: link
 poses, contact query, field, transducer (all 368 taxels).
+
+In the demonstrator trials the compiled kernels (:mod:`twin.tactile.kernels`) and the NumPy
+reference compute every sample side by side on the same state; each tick times the one that runs
+first (alternating), so both are measured right after physics, as in the control loop.
 """
 from __future__ import annotations
 
@@ -12,14 +16,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import os
+
 import numpy as np
 import pybullet as p
 
 from twin.hand import load_hand
+from twin.stdio import redirect_fd
+from twin.tactile import kernels
 from twin.tactile.field import BodyRef, ContactField
 from twin.tactile.scenes import make_hand_scene, make_sphere, make_sponge, module_frame, only_collide_with, \
     write_box_vtk
-from twin.tactile.transducer import load_transducer
+from twin.tactile.transducer import Transducer, load_transducer
 
 SUBSTEPS = 12  # 240 Hz physics, 20 Hz control tick = one 20 Hz sensor sample per tick
 
@@ -68,7 +76,8 @@ def _soft(spec, n_phys: int, n_emu: int) -> dict:
     c, nrm, _, _ = module_frame(sc, "10")
     with tempfile.TemporaryDirectory() as d:
         vtk = write_box_vtk(Path(d) / "sponge.vtk", (0.012, 0.025, 0.025), (3, 5, 5))
-        sp = make_sponge(cid, vtk, c + nrm * 0.0058, young_Pa=1000.0)
+        with redirect_fd(1, os.devnull):  # loadSoftBody prints mesh statistics from C
+            sp = make_sponge(cid, vtk, c + nrm * 0.0058, young_Pa=1000.0)
     nodes = np.array(p.getMeshData(sp, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
     far = np.flatnonzero((nodes - c) @ nrm > ((nodes - c) @ nrm).max() - 1e-4)
     for k in far:
@@ -87,7 +96,8 @@ def _soft(spec, n_phys: int, n_emu: int) -> dict:
 
 def _world_trial(object_name: str, n_ticks: int) -> dict:
     """The real trial scene: the sim backend driven by the scripted demonstrator; per tick, the
-    physics (substeps_per_tick engine steps incl. the PD law) and one full sensor sample, timed apart."""
+    physics (substeps_per_tick engine steps incl. the PD law), one full sensor sample and the same
+    sample by the NumPy reference (field and transducer), timed apart."""
     from twin.backends import make_backend
     from twin.control.tasks import make_controller
 
@@ -95,28 +105,46 @@ def _world_trial(object_name: str, n_ticks: int) -> dict:
         obs = b.reset(seed=0, scene=object_name)
         ctrl = make_controller("demo", b.spec)
         ctrl.reset(b.metadata())
-        phys = emu = 0.0
+        w, sensor = b.world, b.sensor
+        ref_field = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, sensor.field.params, compiled=False)
+        tr = sensor.transducer
+        ref_tr = Transducer.from_params(tr.params, spec=b.spec, baseline=tr.baseline, seed=0)
+        ref_tr.compiled = False
+        phys = 0.0
+        spent = {"emu": [0.0, 0], "ref": [0.0, 0]}
+        worst = 0.0
         lit = 0
-        for _ in range(n_ticks):
+        for k in range(n_ticks):
             b.command(ctrl.act(obs))
             t0 = time.perf_counter()
-            for _ in range(b.world.substeps_per_tick):
-                b.world.step_physics()
-            t1 = time.perf_counter()
-            sample = b.sensor.sample_now(b.world.time_s)
-            t2 = time.perf_counter()
-            phys, emu = phys + t1 - t0, emu + t2 - t1
+            for _ in range(w.substeps_per_tick):
+                w.step_physics()
+            phys += time.perf_counter() - t0
+            order = ("emu", "ref") if k % 2 == 0 else ("ref", "emu")
+            for j, name in enumerate(order):
+                t1 = time.perf_counter()
+                if name == "emu":
+                    sample = sensor.sample_now(w.time_s)
+                else:
+                    ref_f = ref_field.compute(sensor._bodies())
+                    ref_tr.sample(ref_f, w.time_s)
+                if j == 0:  # only the first after physics: the cost the control loop sees
+                    spent[name][0] += time.perf_counter() - t1
+                    spent[name][1] += 1
+            worst = max(worst, float(np.abs(sample.true_forces_N - ref_f).max()))
             lit = max(lit, int((sample.forces_N[:, 2] > 0.01).sum()))
             obs = b.observe()
-    return {"physics_ms_per_tick": 1e3 * phys / n_ticks, "emulation_ms_per_sample": 1e3 * emu / n_ticks,
-            "taxels_lit": lit}
+    emu, ref = (spent[n][0] / max(spent[n][1], 1) for n in ("emu", "ref"))
+    return {"physics_ms_per_tick": 1e3 * phys / n_ticks, "emulation_ms_per_sample": 1e3 * emu,
+            "reference_ms_per_sample": 1e3 * ref, "max_field_diff_N": worst, "taxels_lit": lit}
 
 
 def bench(quick: bool = False) -> dict:
     """Emulation ms per sample, physics ms per tick, and their ratio, for a rigid and a soft scene."""
     spec = load_hand()
     n_phys, n_emu = (20, 20) if quick else (100, 100)
-    out: dict = {"substeps_per_tick": SUBSTEPS}
+    out: dict = {"substeps_per_tick": SUBSTEPS, "kernel": "numba" if kernels.enabled() else "numpy",
+                 "kernel_warm_up_s": round(kernels.warm_up(), 3)}  # compile, or load from the disk cache
     for name, fn in (("rigid", _rigid), ("soft", _soft)):
         print(f"[bench] tactile {name} ...", file=sys.stderr, flush=True)
         r = fn(spec, n_phys if name == "rigid" else max(5, n_phys // 4), n_emu)
@@ -131,6 +159,10 @@ def bench(quick: bool = False) -> dict:
         out[f"{name}_physics_ms_per_tick"] = round(r["physics_ms_per_tick"], 3)
         out[f"{name}_emulation_ms_per_sample"] = round(r["emulation_ms_per_sample"], 3)
         out[f"{name}_ratio_emulation_per_physics_tick"] = round(r["emulation_ms_per_sample"] / r["physics_ms_per_tick"], 3)
+        out[f"{name}_reference_ms_per_sample"] = round(r["reference_ms_per_sample"], 3)
+        out[f"{name}_ratio_reference_per_physics_tick"] = round(r["reference_ms_per_sample"] / r["physics_ms_per_tick"], 3)
+        out[f"{name}_speedup_vs_reference"] = round(r["reference_ms_per_sample"] / r["emulation_ms_per_sample"], 2)
+        out[f"{name}_max_field_diff_N"] = float(f"{r['max_field_diff_N']:.3g}")
         out[f"{name}_taxels_lit_max"] = r["taxels_lit"]
     out["target_ratio"] = 0.15
     out["goal_ratio"] = 0.05

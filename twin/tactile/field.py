@@ -42,6 +42,7 @@ import numpy as np
 import pybullet as p
 
 from twin.hand import HandSpec
+from twin.tactile import kernels
 
 GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_MESH, GEOM_PLANE, GEOM_CAPSULE = 2, 3, 4, 5, 6, 7
 
@@ -323,6 +324,11 @@ class _Plan(NamedTuple):
     rows: tuple[int, ...]  # stick-state rows of the loaded bodies
     fidx: np.ndarray  # (K, W) flat index into the active state (B, 369)
     fidx3: np.ndarray  # (K, 3, W) flat index into the anchor state (B, 3, 369)
+    compiled: bool  # every loaded body is one analytic shape: the compiled kernel handles the sample
+    kgeom: np.ndarray  # (K,) int64 shape kind of each segment's body (compiled kernel)
+    kdims: np.ndarray  # (K, 3) its collision dimensions
+    seg_row: np.ndarray  # (K,) int64 stick-state row of each segment
+    row_arr: np.ndarray  # (B',) int64 the rows of the loaded bodies
 
 
 class _RigidSample(NamedTuple):
@@ -364,8 +370,12 @@ class ContactField:
     """
 
     def __init__(self, client_id: int, hand_id: int, link_index: dict[str, int], spec: HandSpec,
-                 params: FieldParams | None = None):
+                 params: FieldParams | None = None, compiled: bool | None = None):
         self.cid, self.hand, self.spec = client_id, hand_id, spec
+        # the compiled kernel for samples whose loaded bodies are analytic shapes (None: where available)
+        self.compiled = kernels.enabled() if compiled is None else bool(compiled and kernels.enabled())
+        if self.compiled:
+            kernels.warm_up()
         self.params = params or FieldParams()
         lay = spec.layout
         self.n = len(lay.link)
@@ -552,12 +562,14 @@ class ContactField:
             split = self._split = (key, rigid, [b for b in bodies if b.is_soft], self._plans_for(rigid),
                                    {b.body_id: j for j, b in enumerate(rigid)})
         _, rigid, soft, plans, where = split
-        smp = self._rigid_sample(self._query_contacts(rigid), rigid, plans, where) if rigid else None
-        if smp is None:
+        got = self._gather(self._query_contacts(rigid), rigid, plans, where) if rigid else None
+        if got is None:
             self._release(rigid)
             out = np.zeros((self.n, 3))
+        elif got[0].compiled and self.compiled:
+            out = self._rigid_compiled(rigid, got[0], got[1])
         else:
-            out = self._rigid_pack(rigid, smp)
+            out = self._rigid_pack(rigid, self._rigid_arrays(rigid, *got))
         if soft:
             P, Fr = self.taxel_world()
             for b in soft:
@@ -580,13 +592,21 @@ class ContactField:
 
     def _rigid_sample(self, cps, rigid: list[BodyRef], plans: dict | None = None,
                       where: dict[int, int] | None = None) -> _RigidSample | None:
-        """The loaded segments of this sample and their normal loads; None if no sensored link carries load.
+        """The loaded segments of this sample and their normal loads (the NumPy reference path); None
+        if no sensored link carries load. Arguments as :meth:`_gather`."""
+        got = self._gather(cps, rigid, plans, where)
+        return None if got is None else self._rigid_arrays(rigid, *got)
+
+    def _gather(self, cps, rigid: list[BodyRef], plans: dict | None = None, where: dict[int, int] | None = None
+                ) -> tuple[_Plan, np.ndarray, dict[int, list], dict] | None:
+        """The plan of this sample's loaded segments, their rows ``a`` (K, 35) (see :class:`_RigidSample`),
+        the contact points per segment key and the field frames per body; None if no sensored link
+        carries load.
 
         The contact points (a few per sample) are summed per (body, link) segment in plain Python, and
         each segment's rotation and offset are gathered in plain floats (cheaper than array calls at
-        this size); then one array conversion and two matmuls give every loaded taxel in its body's
-        field frame. ``plans``: :meth:`_plans_for` of ``rigid``, ``where``: body id -> position in
-        ``rigid`` (both made if None).
+        this size), then converted to one array. ``plans``: :meth:`_plans_for` of ``rigid``, ``where``:
+        body id -> position in ``rigid`` (both made if None).
         """
         if not cps:
             return None
@@ -656,8 +676,12 @@ class ContactField:
             # in the link frame), Fn, Fn / k
             rows.append((r[0], r[1], r[2], px - bp[0], nx, fx, r[3], r[4], r[5], py - bp[1], ny, fy,
                          r[6], r[7], r[8], pz - bp[2], nz, fz, *ir, nx, ny, nz, fx, fy, fz, fn, fn / ks))
-        a = np.array(rows)
-        K = len(keys)
+        return plan, np.array(rows), points, inv
+
+    def _rigid_arrays(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray, points: dict[int, list],
+                      inv: dict) -> _RigidSample:
+        """NumPy reference: two matmuls give every loaded taxel in its body's field frame, then the loads."""
+        K = len(plan.keys)
         M = np.matmul(a[:, 18:33].reshape(K, 5, 3), a[:, :18].reshape(K, 3, 6))  # (K, 5, 6)
         vb = M[:, :3, 4:].transpose(0, 2, 1)  # (K, 2, 3): n_c, F / (Fn ks) in the field frame
         # (K, 5, 4 W): taxel positions and frames in the field frame (rows 0-2); n_c (row 3) and
@@ -665,6 +689,19 @@ class ContactField:
         # columns, the engine friction along (ks sx, ks sy) on the shear columns
         X = np.matmul(M[:, :, :4], plan.local4)
         return _RigidSample(plan, a, vb, X, self._loads(rigid, plan, a, vb, X, points, inv))
+
+    def _rigid_compiled(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray) -> np.ndarray:
+        """:meth:`_rigid_pack` of :meth:`_rigid_arrays` in one compiled call (:func:`kernels.rigid_field`):
+        (368, 3) N; the stick-slip state is updated in place."""
+        if len(rigid) > len(plan.bodies):
+            self._release([b for j, b in enumerate(rigid) if j not in plan.geoms])
+        prm = self.params
+        out = np.zeros((self.n + _ROW_PAD, 3))
+        kernels.rigid_field(a, plan.local4, plan.kgeom, plan.kdims, plan.kern, plan.mu, plan.gidx, plan.seg_row,
+                            plan.row_arr, self._r_act, self._r_anc, prm.contact_range_m, prm.min_normal_N,
+                            prm.shear_stiffness_N_per_m, prm.engine_shear, out, np.empty(plan.valid.shape))
+        self._r_engaged.update(plan.rows)
+        return out[:self.n]
 
     def _plans_for(self, rigid: list[BodyRef]) -> dict[tuple[int, ...], _Plan]:
         """The cache of :class:`_Plan` per segment keys for this list of rigid bodies."""
@@ -715,6 +752,13 @@ class ContactField:
             else:
                 runs.append([bstart, bend, -1, j])
             bstart = bend
+        compiled = all(geoms[j].analytic and len(geoms[j].shapes) == 1 for j in bodies)
+        kgeom = np.array([geoms[j].shapes[0].geom if compiled else -1 for j in seg_body], np.int64)
+        kdims = np.zeros((K, 3))
+        if compiled:
+            for k, j in enumerate(seg_body):
+                d = np.asarray(geoms[j].shapes[0].dims, float).ravel()[:3]
+                kdims[k, :len(d)] = d
         plan = _Plan(keys=keys, seg_links=seg_links, seg_body=tuple(seg_body),
                      child_links=sorted({l for l in seg_links if l >= 0}), has_palm=-1 in seg_links,
                      bodies=bodies, geoms=geoms, W=W, local4=np.ascontiguousarray(local.reshape(K, 4, 4 * W)),
@@ -724,7 +768,9 @@ class ContactField:
                          (k0, k1, gk, dims, 0.5 * dims[:, :3, None] if gk == GEOM_BOX else None)
                          for k0, k1, gk, dims in runs),
                      rows=tuple(rowmap[j] for j in bodies), fidx=seg_row[:, None] * n1 + gidx,
-                     fidx3=(3 * seg_row[:, None, None] + np.arange(3)[None, :, None]) * n1 + gidx[:, None, :])
+                     fidx3=(3 * seg_row[:, None, None] + np.arange(3)[None, :, None]) * n1 + gidx[:, None, :],
+                     compiled=compiled, kgeom=kgeom, kdims=kdims, seg_row=seg_row,
+                     row_arr=np.array([rowmap[j] for j in bodies], np.int64))
         plans = self._plans_for(rigid)
         if len(plans) >= _PLAN_CACHE_MAX:
             plans.clear()

@@ -47,6 +47,7 @@ from twin.assets import asset_dir
 from twin.config import config_to_dict, load_config
 from twin.hand import HandSpec, load_hand
 from twin.hand.spec import N_TAXELS
+from twin.tactile import kernels
 
 DEFAULT_CONFIG = "uskin_default.toml"
 AHEAD_SAMPLES = 32  # samples of noise / drift drawn ahead per block
@@ -214,6 +215,7 @@ class Transducer:
     poisson: np.ndarray  # (368, 368, 2): shear_x/y per N of neighbour normal load
     rng: np.random.Generator = field(default_factory=lambda: np.random.Generator(np.random.SFC64(0)))
     state: _State | None = None
+    compiled: bool | None = None  # the compiled sample kernel (None: where available; False: NumPy reference)
 
     @classmethod
     def from_params(cls, params: TransducerParams | None = None, spec: HandSpec | None = None,
@@ -273,7 +275,7 @@ class Transducer:
             s = np.where(np.isfinite(s_in), s_in, s)
             nom = s
         t = replace(self, baseline=b, sensitivity=s, nominal_sensitivity=nom, state=None)
-        t._blk_cache = None
+        t._blk_cache = t._kern_cache = None
         t.reset(seed=None)
         return t
 
@@ -364,6 +366,25 @@ class Transducer:
             self._blk_cache = (perm3, np.argsort(perm3), groups)
         return self._blk_cache
 
+    def _kernel_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_blocks` for :func:`kernels.transduce_sample`: ``perm3`` (1104,), ``blocks`` (nb, 3)
+        int64 (start in the grouped order, 3 m, start in ``maps``) and the flat maps (cached with them)."""
+        blk = self._blk_cache or self._blocks()
+        hit = getattr(self, "_kern_cache", None)
+        if hit is None or hit[0] is not blk:
+            perm3, _, groups = blk
+            rows, flat, off = [], [], 0
+            for s, _, n, d, maps in groups:
+                for b in range(n):
+                    rows.append((s + b * d, d, off))
+                    off += d * d
+                flat.append(maps.reshape(-1))
+            self._base_flat = np.ascontiguousarray(self.baseline, dtype=float).reshape(-1)
+            self._nom_flat = np.ascontiguousarray(self.nominal_sensitivity, dtype=float).reshape(-1)
+            hit = self._kern_cache = (blk, np.ascontiguousarray(perm3, dtype=np.int64),
+                                      np.array(rows, np.int64).reshape(-1, 3), np.ascontiguousarray(np.concatenate(flat)))
+        return hit[1], hit[2], hit[3]
+
     def forward(self, forces_N: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """(368, 3) N in taxel frames -> (368, 3) uint16 raw counts (server order) at time ``t_s`` s
         (:meth:`sample` without the N)."""
@@ -377,7 +398,14 @@ class Transducer:
         Ornstein-Uhlenbeck step over the time since the last sample (taken to 1 ns; none at the first
         sample or if the time did not advance). The returned arrays are the caller's (never reused).
         """
-        y, loaded = self._transduce(forces_N)
+        compiled = self._use_kernels()
+        if compiled:  # the array work is one compiled call below (an unloaded skin included)
+            f = forces_N if type(forces_N) is np.ndarray and forces_N.dtype == np.float64 else np.asarray(forces_N,
+                                                                                                         float)
+            if f.shape != (N_TAXELS, 3):
+                raise ValueError(f"forces_N must be (368, 3), got {f.shape}")
+        else:
+            y, loaded = self._transduce(forces_N)
         st = self.state
         dt = round(t_s - st.t_last, 9) if st.t_last is not None and t_s > st.t_last else 0.0
         st.t_last = t_s
@@ -394,6 +422,16 @@ class Transducer:
         self._last_dt = dt
         ah.i = i + 1
         st.drift = ah.drift[i]
+        if compiled:  # unloaded, the play operator's state is 0 and the reading is the rest reading
+            perm3, blocks, maps = self._kernel_maps()
+            y = np.empty((N_TAXELS, 3))
+            counts, newtons = np.empty((N_TAXELS, 3), np.uint16), np.empty((N_TAXELS, 3))
+            kernels.transduce_sample(np.ascontiguousarray(f).reshape(-1), perm3, blocks, maps,
+                                     st.hyst.reshape(-1), 0.5 * self.params.hysteresis_frac, ah.rest[i].reshape(-1),
+                                     self._base_flat, self._nom_flat, y.reshape(-1), counts.reshape(-1),
+                                     newtons.reshape(-1))
+            st.hyst = y
+            return counts, newtons
         if not loaded:  # y == 0: the unloaded reading
             if not ah.idle_at <= i < ah.idle_end:
                 self._idle(ah, i)
@@ -406,10 +444,24 @@ class Transducer:
         c /= self.nominal_sensitivity
         return counts, c
 
+    def _use_kernels(self) -> bool:
+        return kernels.enabled() if self.compiled is None else bool(self.compiled) and kernels.enabled()
+
     def _predict(self, ah: _Ahead, dt_s: float) -> None:
         """Fill the drift walk and the rest readings of the block's samples ``ah.i..`` assuming each
         advances the time by ``dt_s`` s (from the current drift state)."""
         i, prm = ah.i, self.params
+        if self._use_kernels():
+            a, s = self._drift_step(dt_s) if dt_s > 0 else (1.0, np.zeros(3))
+            B = len(ah.noise)
+            self._kernel_maps()
+            kernels.predict_block(ah.bits.reshape(B, -1), ah.noise.reshape(B, -1), ah.drift.reshape(B, -1),
+                                  ah.rest.reshape(B, -1), i, np.ascontiguousarray(self.state.drift).reshape(-1), a,
+                                  s * UNIFORM_SCALE, s * (UNIFORM_SCALE * UNIFORM_MID),
+                                  np.array([prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB]),
+                                  self._base_flat, dt_s > 0)
+            ah.dt, ah.idle_at, ah.idle_end = dt_s, 0, 0
+            return
         if dt_s > 0:
             a, s = self._drift_step(dt_s)
             step = np.multiply(ah.bits[i:], s * UNIFORM_SCALE, out=ah.tmp[i:])  # innovations x their std

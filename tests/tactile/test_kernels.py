@@ -1,0 +1,160 @@
+"""The compiled tactile kernels against the NumPy reference path (same state, sample by sample)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from twin.tactile import kernels
+from twin.tactile.field import ContactField
+from twin.tactile.scenes import make_box, make_sphere, module_frame, only_collide_with
+from twin.tactile.transducer import Transducer, load_transducer
+
+from _tactile_helpers import ref
+
+pytestmark = pytest.mark.skipif(not kernels.enabled(), reason="numba is not installed")
+MODULE = "10"
+
+
+def _pair(scene, hand):
+    a = ContactField(scene.client_id, scene.hand_id, scene.link_index, hand)
+    b = ContactField(scene.client_id, scene.hand_id, scene.link_index, hand, compiled=False)
+    assert a.compiled and not b.compiled
+    return a, b
+
+
+def _assert_same_state(a: ContactField, b: ContactField) -> None:
+    for body, st in b._stick.items():
+        np.testing.assert_array_equal(a._stick[body].active, st.active)
+        on = st.active
+        np.testing.assert_allclose(a._stick[body].anchor[on], st.anchor[on], atol=1e-12)
+
+
+def _shape(cid: int, geom: int, pos, **kw) -> int:
+    col = p.createCollisionShape(geom, physicsClientId=cid, **kw)
+    body = p.createMultiBody(baseMass=0.03, baseCollisionShapeIndex=col, basePosition=list(map(float, pos)),
+                             physicsClientId=cid)
+    p.changeDynamics(body, -1, lateralFriction=0.7, physicsClientId=cid)
+    return body
+
+
+@pytest.mark.parametrize("kind", ["sphere", "box", "cylinder", "capsule"])
+def test_compiled_field_equals_reference_pressing_and_sliding(rigid_scene, hand, kind):
+    """Each analytic shape pressed, slid (slip and re-anchoring) and lifted on a module: the compiled
+    field and its stick-slip state equal the NumPy reference's to 1e-9 N / 1e-12 m on every sample."""
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    if kind == "sphere":
+        body = make_sphere(cid, 0.005, c + n * 0.005, mass_kg=0.02, friction=0.7)
+    elif kind == "box":
+        body = make_box(cid, (0.002, 0.005, 0.005), c + n * 0.002, mass_kg=0.03, friction=0.7)
+    elif kind == "cylinder":
+        body = _shape(cid, p.GEOM_CYLINDER, c + n * 0.004, radius=0.004, height=0.012)
+    else:
+        body = _shape(cid, p.GEOM_CAPSULE, c + n * 0.004, radius=0.004, height=0.01)
+    only_collide_with(sc, body, ["link_1.0"])
+    slide, creep = (1.2, 0.1) if kind == "box" else (0.0, 0.0)  # the round shapes would roll away
+    p.changeDynamics(body, -1, rollingFriction=0.05, spinningFriction=0.05, physicsClientId=cid)
+    fast, slow = _pair(sc, hand)
+    bodies = [ref(body, 0.7)]
+    loaded = 0
+    for i in range(120):
+        lift = 90 <= i < 94  # leaves the skin for a while: the springs release
+        f = n * 0.3 if lift else -n * (2.5 + 0.5 * np.sin(i / 7.0)) + sy * (slide if 30 <= i < 36 else creep)
+        pos = p.getBasePositionAndOrientation(body, physicsClientId=cid)[0]
+        p.applyExternalForce(body, -1, list(map(float, f)), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        got, want = fast.compute(bodies), slow.compute(bodies)
+        np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
+        _assert_same_state(fast, slow)
+        loaded += int(want[:, 2].sum() > 0.5)
+    assert loaded > 80
+
+
+def test_compiled_field_equals_reference_in_a_box_trial():
+    """The sim backend's box scene (object box and the table's lawn box on several links at once)
+    under a press-and-sweep motion: compiled and reference fields agree sample by sample."""
+    from twin.backends import make_backend
+    from twin.sim.motions import press_and_sweep
+
+    with make_backend("sim") as b:
+        b.reset(seed=2, scene="corrugated_box")
+        w = b.world
+        assert b.sensor.field.compiled
+        slow = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, b.sensor.field.params, compiled=False)
+        bodies = b.sensor._bodies()
+        touched = 0
+        for q in press_and_sweep(b.spec, duration_s=3.0):
+            b.command(q)
+            for _ in range(w.substeps_per_tick):
+                w.step_physics()
+            got, want = b.sensor.field.compute(bodies), slow.compute(bodies)
+            np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
+            touched += int((want[:, 2] > 0).sum() > 0)
+        _assert_same_state(b.sensor.field, slow)
+        assert touched > 5
+
+
+def test_compiled_transducer_gives_the_reference_counts():
+    """Loaded and unloaded samples, steady and irregular time steps, hysteresis: the compiled sample
+    gives the same counts and newtons as the NumPy reference, and the same drift and play state."""
+    fast, slow = load_transducer(seed=7), load_transducer(seed=7)
+    slow.compiled = False
+    rng = np.random.default_rng(3)
+    t = 0.0
+    for i in range(200):
+        t += (0.05, 0.05, 0.013, 0.05, 0.0)[i % 5] if i > 80 else 0.05
+        f = np.zeros((368, 3))
+        if i % 4:
+            idx = rng.choice(368, 30, replace=False)
+            f[idx] = rng.normal(size=(30, 3)) * [0.3, 0.3, 2.0]
+            f[idx, 2] = np.abs(f[idx, 2])
+        c1, n1 = fast.sample(f, t)
+        c2, n2 = slow.sample(f, t)
+        np.testing.assert_array_equal(c1, c2)
+        np.testing.assert_array_equal(n1, n2)
+        np.testing.assert_array_equal(fast.state.drift, slow.state.drift)
+        np.testing.assert_allclose(fast.state.hyst, slow.state.hyst, atol=1e-9, rtol=0)
+
+
+def test_compiled_sample_is_deterministic_per_seed():
+    a, b = load_transducer(seed=11), load_transducer(seed=11)
+    f = np.zeros((368, 3))
+    f[40:60, 2] = 1.5
+    for k in range(40):
+        np.testing.assert_array_equal(a.sample(f * (k % 3), 0.05 * k)[0], b.sample(f * (k % 3), 0.05 * k)[0])
+
+
+def test_the_reference_path_can_be_selected():
+    """``TWIN_TACTILE_KERNEL=numpy`` runs everything through the NumPy reference."""
+    code = ("from twin.tactile import kernels; from twin.tactile.transducer import load_transducer; "
+            "t = load_transducer(seed=0); print(kernels.enabled(), t._use_kernels())")
+    env = dict(os.environ, TWIN_TACTILE_KERNEL="numpy")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_warm_up_compiles_both_kernels():
+    assert kernels.warm_up() >= 0.0
+    for fn in (kernels.rigid_field, kernels.transduce_sample, kernels.predict_block):
+        assert fn.signatures, fn
+
+
+def test_with_calibration_rebuilds_the_kernel_maps():
+    t = load_transducer(seed=0)
+    f = np.zeros((368, 3))
+    f[:16, 2] = 1.0
+    t.sample(f, 0.0)
+    sens = np.full((368, 3), np.nan)
+    sens[:16, 2] = 2.0 * t.nominal_sensitivity[:16, 2]
+    t2 = t.with_calibration(sensitivity=sens)
+    assert isinstance(t2, Transducer)
+    ref_t = t.with_calibration(sensitivity=sens)
+    ref_t.compiled = False
+    t2.reset(seed=4)
+    ref_t.reset(seed=4)
+    np.testing.assert_array_equal(t2.sample(f, 0.05)[0], ref_t.sample(f, 0.05)[0])

@@ -1,0 +1,280 @@
+"""Compiled hot paths of the tactile emulation (numba), one call per sensor sample.
+
+Two kernels replace the per-sample array work of the NumPy reference code, which stays in
+:mod:`twin.tactile.field` and :mod:`twin.tactile.transducer` as the reference the tests compare
+against:
+
+* :func:`rigid_field` - every loaded (rigid body, sensored link) segment of one sample: taxel
+  poses in the body's field frame, the facing test and the signed distance to the body's
+  analytic shape, the Winkler solve and the skin spread, the stick-slip update of the springs
+  (state arrays updated in place) and the scatter into the ``(369, 3)`` output.
+* :func:`transduce_sample` - the per-module linear maps (spread, Poisson shear, coupling,
+  sensitivity) on the modules that carry load, the hysteresis play operator, the rest reading,
+  rounding and the reading in newtons.
+
+The kernels are plain loops in IEEE double precision (no ``fastmath``): they reproduce the
+reference to rounding (sums are taken in another order than NumPy's BLAS and pairwise
+reductions, ~1e-15 relative), so a count that lies within ~1e-12 LSB of a rounding boundary may
+differ by one LSB between the two paths; runs of either path are bit-identical for the same seed.
+
+Compilation is cached on disk (numba ``cache=True``) and done by :func:`warm_up`, which the sensor
+calls when it is built, never inside the control loop. ``TWIN_TACTILE_KERNEL=numpy`` selects the
+reference path; without numba the reference path is used.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+try:  # optional at run time: the NumPy reference path needs nothing beyond numpy
+    import numba
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    numba = None
+
+GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_PLANE, GEOM_CAPSULE = 2, 3, 4, 6, 7
+FACING_COS = 0.2  # a taxel faces the object if n_contact . n_taxel > this (as in the reference)
+
+
+_ENABLED = numba is not None and os.environ.get("TWIN_TACTILE_KERNEL", "numba").strip().lower() != "numpy"
+
+
+def enabled() -> bool:
+    """True if the compiled kernels are available and not switched off (read once, at import)."""
+    return _ENABLED
+
+
+def _jit(fn):
+    if numba is None:  # pragma: no cover
+        return fn
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+@_jit
+def _sdf(geom: int, d: np.ndarray, x: float, y: float, z: float) -> float:
+    """Signed distance (m, < 0 inside) of a point in the shape frame to one analytic primitive
+    (``d``: PyBullet's collision dimensions, see :func:`twin.tactile.field.sdf_geom`)."""
+    if geom == GEOM_BOX:
+        qx = abs(x) - 0.5 * d[0]
+        qy = abs(y) - 0.5 * d[1]
+        qz = abs(z) - 0.5 * d[2]
+        inside = min(max(max(qx, qy), qz), 0.0)
+        qx = max(qx, 0.0)
+        qy = max(qy, 0.0)
+        qz = max(qz, 0.0)
+        return np.sqrt(qx * qx + qy * qy + qz * qz) + inside
+    if geom == GEOM_SPHERE:
+        return np.sqrt(x * x + y * y + z * z) - d[0]
+    if geom == GEOM_CYLINDER:
+        rad = np.sqrt(x * x + y * y) - d[1]
+        h = abs(z) - 0.5 * d[0]
+        a = max(rad, 0.0)
+        b = max(h, 0.0)
+        return np.sqrt(a * a + b * b) + min(max(rad, h), 0.0)
+    if geom == GEOM_CAPSULE:
+        half = 0.5 * d[0]
+        dz = z - min(max(z, -half), half)
+        return np.sqrt(x * x + y * y + dz * dz) - d[1]
+    # plane: dims[0:3] is its normal
+    nn = max(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 1e-12)
+    return (x * d[0] + y * d[1] + z * d[2]) / nn
+
+
+@_jit
+def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.ndarray, kern: np.ndarray,
+                mu: np.ndarray, gidx: np.ndarray, seg_row: np.ndarray, body_rows: np.ndarray,
+                act: np.ndarray, anc: np.ndarray, contact_range_m: float, min_normal_N: float,
+                shear_k_N_per_m: float, engine_shear: bool, out: np.ndarray, fnk: np.ndarray) -> None:
+    """One sample of the rigid contact field (see :meth:`twin.tactile.field.ContactField._loads` and
+    ``_rigid_pack`` for the model; this is the same computation, segment by segment).
+
+    ``a`` (K, 35) the per-segment rows of ``_RigidSample.a``; ``local4`` (K, 4, 4 W), ``kern``
+    (K, W, W) N/m, ``mu`` (K, W), ``gidx`` (K, W) (368 on padding) from the plan; ``geom`` (K,) and
+    ``dims`` (K, 3) the analytic shape of each segment's body in its field frame; ``seg_row`` (K,)
+    the stick-state row of each segment, ``body_rows`` the rows of the loaded bodies; ``act``
+    (B, 369) bool and ``anc`` (B, 3, 369) m the stick-slip state (updated in place). Writes the
+    loads into ``out`` (369, 3) N (added: x, y shear, z normal; row 368 is scratch) and the spread
+    normal loads into ``fnk`` (K, W) N.
+    """
+    K = a.shape[0]
+    W = kern.shape[1]
+    inf = np.inf
+    X = np.empty((5, 4 * W))
+    M = np.empty((5, 4))
+    gs = np.empty(W)
+    srt = np.empty(W)
+    depth = np.empty(W)
+    prev = np.empty((K, W), np.bool_)  # spring engaged before this sample
+    for k in range(K):
+        for w in range(W):
+            prev[k, w] = act[seg_row[k], gidx[k, w]]
+    for r in body_rows:  # engaged exactly where in contact now
+        act[r, :] = False
+    for k in range(K):
+        ak = a[k]
+        # M (5, 4) = [field <- world rotation; n_c; F / (Fn ks)] (5, 3) @ [link rotation | offset] (3, 4)
+        for i in range(5):
+            for j in range(4):
+                s = 0.0
+                for m in range(3):
+                    s += ak[18 + 3 * i + m] * ak[6 * m + j]
+                M[i, j] = s
+        for i in range(5):
+            for c in range(4 * W):
+                X[i, c] = M[i, 0] * local4[k, 0, c] + M[i, 1] * local4[k, 1, c] + M[i, 2] * local4[k, 2, c] \
+                    + M[i, 3] * local4[k, 3, c]
+        # gaps of the facing taxels, limited to contact_range_m beyond the closest one
+        gmin = inf
+        for w in range(W):
+            if X[3, 3 * W + w] > FACING_COS:
+                g = _sdf(geom[k], dims[k], X[0, w], X[1, w], X[2, w])
+            else:
+                g = inf
+            gs[w] = g
+            if g < gmin:
+                gmin = g
+        lim = gmin + contact_range_m
+        for w in range(W):
+            if gs[w] > lim:
+                gs[w] = inf
+            srt[w] = gs[w]
+        srt.sort()
+        # Winkler: d0 = min over m of (Fn / k + sum of the m smallest gaps) / m
+        csum = 0.0
+        d0 = 1e300
+        for m in range(W):
+            csum += srt[m]
+            v = (csum + ak[34]) * (1.0 / (m + 1))
+            if v < d0:
+                d0 = v
+        for w in range(W):
+            depth[w] = max(d0 - gs[w], 0.0)
+        for w in range(W):
+            s = 0.0
+            for v in range(W):
+                s += kern[k, w, v] * depth[v]
+            fnk[k, w] = s
+        # stick-slip shear along (sx, sy)
+        row = seg_row[k]
+        for w in range(W):
+            t = gidx[k, w]
+            f = fnk[k, w]
+            touch = f > min_normal_N
+            fn_t = f if touch else 0.0
+            px, py, pz = X[0, w], X[1, w], X[2, w]
+            if prev[k, w]:
+                ax, ay, az = anc[row, 0, t], anc[row, 1, t], anc[row, 2, t]
+            else:
+                ax, ay, az = px, py, pz
+            dx, dy, dz = ax - px, ay - py, az - pz
+            c0, c1 = W + w, 2 * W + w
+            u0 = dx * X[0, c0] + dy * X[1, c0] + dz * X[2, c0]
+            u1 = dx * X[0, c1] + dy * X[1, c1] + dz * X[2, c1]
+            e0 = e1 = 0.0
+            if engine_shear:
+                e0 = X[4, c0] * fn_t
+                e1 = X[4, c1] * fn_t
+                u0 += e0
+                u1 += e1
+            mag = np.sqrt(u0 * u0 + u1 * u1)
+            cone = mu[k, w] * fn_t
+            if mag > cone:  # slip: limit to the cone, re-anchor so the spring carries the rest
+                sc = cone / max(mag, cone + 1e-300)
+                u0 *= sc
+                u1 *= sc
+                s0, s1 = u0 - e0, u1 - e1
+                inv = 1.0 / (shear_k_N_per_m * shear_k_N_per_m)
+                ax = (X[0, c0] * s0 + X[0, c1] * s1) * inv + px
+                ay = (X[1, c0] * s0 + X[1, c1] * s1) * inv + py
+                az = (X[2, c0] * s0 + X[2, c1] * s1) * inv + pz
+            act[row, t] = touch
+            anc[row, 0, t] = ax
+            anc[row, 1, t] = ay
+            anc[row, 2, t] = az
+            out[t, 0] += u0
+            out[t, 1] += u1
+            out[t, 2] += f
+
+
+@_jit
+def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps: np.ndarray, hyst: np.ndarray,
+                     band_half: float, rest: np.ndarray, baseline: np.ndarray, nominal: np.ndarray, y: np.ndarray,
+                     counts: np.ndarray, newtons: np.ndarray) -> None:
+    """One loaded transducer sample (see :meth:`twin.tactile.transducer.Transducer.sample`).
+
+    ``f`` (1104,) N, server order (368 taxels x 3 axes, flattened); ``perm3`` (1104,) the server index
+    of each grouped component; ``blocks`` (nb, 3) int (start in the grouped order, size 3 m, start in
+    the flat ``maps``), ``maps`` flat LSB/N (row-major (3 m, 3 m) per module block); ``hyst`` (1104,)
+    the play operator's state, ``band_half`` = hysteresis_frac / 2; ``rest`` (1104,) counts noise +
+    baseline + drift of this sample; ``baseline``, ``nominal`` (1104,) counts and LSB/N. Writes the new
+    state ``y`` (1104,) counts above rest, ``counts`` (1104,) uint16 and ``newtons`` (1104,) N.
+    """
+    lin = np.empty(f.shape[0])
+    x = np.empty(f.shape[0])
+    for b in range(blocks.shape[0]):
+        s, d, o = blocks[b, 0], blocks[b, 1], blocks[b, 2]
+        loaded = False
+        for i in range(d):
+            x[i] = f[perm3[s + i]]
+            if x[i] != 0.0:
+                loaded = True
+        for i in range(d):
+            acc = 0.0
+            if loaded:
+                row = maps[o + i * d:o + (i + 1) * d]
+                for j in range(d):
+                    acc += row[j] * x[j]
+            lin[perm3[s + i]] = acc
+    for t in range(f.shape[0]):
+        v = lin[t]
+        band = abs(v) * band_half
+        h = max(hyst[t], v - band)
+        h = min(h, v + band)
+        y[t] = h
+        c = np.rint(h + rest[t])
+        c = min(max(c, 0.0), 65535.0)
+        counts[t] = np.uint16(c)
+        newtons[t] = (c - baseline[t]) / nominal[t]
+
+
+@_jit
+def predict_block(bits: np.ndarray, noise: np.ndarray, drift: np.ndarray, rest: np.ndarray, i: int,
+                  d0: np.ndarray, a: float, mul3: np.ndarray, off3: np.ndarray, std3: np.ndarray,
+                  baseline: np.ndarray, stepping: bool) -> None:
+    """Drift walk and rest readings of a noise block's samples ``i..B-1`` (see
+    :meth:`twin.tactile.transducer.Transducer._predict`): ``bits`` (B, 1104) uint16 innovations,
+    ``noise`` (B, 1104) standard normals, ``d0`` (1104,) LSB the drift before sample ``i``, ``a`` the
+    decay per step, innovation = bits x ``mul3`` - ``off3`` per axis (LSB), ``std3`` the noise std per
+    axis (LSB), ``baseline`` (1104,) counts; without ``stepping`` the drift stays ``d0``. Writes
+    ``drift`` and ``rest`` (B, 1104) (noise + baseline + drift) for those samples."""
+    B, n = noise.shape
+    for e in range(n):
+        ax = e % 3
+        d = d0[e]
+        for k in range(i, B):
+            if stepping:
+                d = d * a + (bits[k, e] * mul3[ax] - off3[ax])
+            drift[k, e] = d
+            rest[k, e] = noise[k, e] * std3[ax] + baseline[e] + d
+    return
+
+
+def warm_up() -> float:
+    """Compile (or load from the on-disk cache) both kernels on a tiny input; returns the seconds it took."""
+    if not enabled():
+        return 0.0
+    t0 = time.perf_counter()
+    W = 2
+    a = np.zeros((1, 35))
+    a[0, [0, 4, 8, 18, 22, 26]] = 1.0
+    act = np.zeros((1, 369), np.bool_)
+    rigid_field(a, np.zeros((1, 4, 4 * W)), np.full(1, GEOM_BOX, np.int64), np.ones((1, 3)), np.zeros((1, W, W)),
+                np.zeros((1, W)), np.full((1, W), 368, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                act, np.zeros((1, 3, 369)), 4e-3, 1e-4, 2000.0, True, np.zeros((369, 3)), np.zeros((1, W)))
+    z = np.zeros(3)
+    transduce_sample(z, np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9), z, 0.01, z, z, np.ones(3),
+                     np.zeros(3), np.zeros(3, np.uint16), np.zeros(3))
+    b2 = np.zeros((1, 3))
+    predict_block(np.zeros((1, 3), np.uint16), b2, b2.copy(), b2.copy(), 0, z, 1.0, z, z, z, z, True)
+    return time.perf_counter() - t0
