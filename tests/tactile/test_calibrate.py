@@ -15,7 +15,7 @@ from twin.tactile.xela import parse_frame, serialize_frame
 
 def _truth(hand, real_dir):
     base = parse_frame((real_dir / "XR23AHRCPP_frame.json").read_text()).counts.astype(float) + 123.0
-    p = replace(TransducerParams(), cross_axis_std=0.0, spread_frac=0.0, poisson_frac=0.0, hysteresis_frac=0.0,
+    p = replace(TransducerParams(), cross_axis_std=0.0, spread_frac=0.0, poisson_frac=0.0, rim_frac=0.0, hysteresis_frac=0.0,
                 drift_std_x_LSB=0.0, drift_std_y_LSB=0.0, drift_std_z_LSB=0.0, noise_std_x_LSB=3.0,
                 noise_std_y_LSB=3.0, noise_std_z_LSB=4.0, sensitivity_spread_frac=0.1, unit_seed=7)
     return Transducer.from_params(p, spec=hand, baseline=base, seed=1)

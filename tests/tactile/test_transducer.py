@@ -99,7 +99,7 @@ def test_hysteresis_unloading_reads_higher(hand):
     up, down = np.array(up), np.array(down)[::-1]
     assert (down[1:-1] > up[1:-1]).all()
     assert down[0] == pytest.approx(0.0, abs=1e-12)  # returns to zero
-    assert (down - up).max() <= prm.hysteresis_frac * 5.0 * 1.1 + 1e-9
+    assert (down - up).max() <= prm.hysteresis_frac * up.max() * 1.1 + 1e-9  # of the full-scale reading
 
 
 def test_reset_seed_reproducible(hand):
@@ -118,7 +118,8 @@ def test_fit_baseline_and_sensitivity_recover_truth(hand):
     b = fit_baseline(rest)
     assert np.abs(b - (tr.baseline + tr.state.drift)).max() < 2.0
     rng = np.random.default_rng(0)
-    prm = dataclasses.replace(tr.params, spread_frac=0, poisson_frac=0, cross_axis_std=0, hysteresis_frac=0)
+    prm = dataclasses.replace(tr.params, spread_frac=0, poisson_frac=0, rim_frac=0, cross_axis_std=0,
+                              hysteresis_frac=0)
     t2 = Transducer.from_params(prm, spec=hand, seed=2)
     loads = rng.uniform(-0.5, 0.5, size=(60, 368, 3))
     loads[..., 2] = np.abs(loads[..., 2]) * 4
@@ -166,6 +167,7 @@ def test_forward_matches_per_taxel_reference(hand):
         v = sp[i].copy()
         for j in range(368):
             v[:2] += tr.poisson[i, j] * sp[j, 2]
+            v[2] += (tr.rim[:, j].sum() if i == j else -tr.rim[i, j]) * f[j, 2]  # zero-sum rim
         ref[i] = tr.coupling[i] @ v
     np.testing.assert_allclose(got, ref, atol=1e-12)
 
@@ -208,6 +210,7 @@ def test_forward_equals_plain_chain_with_noise_and_drift(hand):
             innovation = (bits.reshape(AHEAD_SAMPLES, 368, 3) - UNIFORM_MID) * UNIFORM_SCALE
         v = tr.spread @ f
         v[:, :2] += np.einsum("ija,j->ia", tr.poisson, v[:, 2])
+        v[:, 2] += tr.rim.sum(axis=0) * f[:, 2] - tr.rim @ f[:, 2]
         v = np.einsum("iab,ib->ia", tr.coupling, v)
         h = prm.hysteresis_frac / 2
         hyst = np.clip(hyst, v - h * np.abs(v), v + h * np.abs(v))

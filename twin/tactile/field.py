@@ -53,7 +53,8 @@ class FieldParams:
 
     skin_stiffness_N_per_m: float = 5000.0  # normal spring of one taxel cell (silicone skin)
     shear_stiffness_N_per_m: float = 2000.0  # tangential spring of one taxel cell
-    spread_sigma_m: float = 2.5e-3  # Gaussian spread of load over neighbouring taxels (same link)
+    spread_sigma_m: float = 1.5e-3  # Gaussian spread of load over neighbouring taxels (same link); with the
+    #                                 transducer's rim, a partial press lights the patch as on real modules
     contact_range_m: float = 4.0e-3  # taxels farther than this from the object surface carry no load
     fallback_radius_m: float = 0.01  # surface curvature radius assumed for mesh shapes
     soft_node_radius_m: float = 3.0e-3  # nodes within this distance of a taxel inform its indentation

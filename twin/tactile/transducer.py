@@ -6,6 +6,10 @@ Signal chain per sample (all vectorised over the 368 taxels, server order):
    over neighbouring taxels of the same module (``spread_frac``, ``spread_sigma_m``);
 2. Poisson-like shear: a normal load on a neighbour pushes the magnet sideways, away from it:
    ``shear_i += poisson_frac * sum_j N_j g(d_ij) (p_i - p_j)/|p_i - p_j|`` (in taxel i's x/y axes);
+   negative rim: a normal load pulls the skin around it, whose taxels read less normal load:
+   ``z_i -= rim_frac * sum_j R_ij N_j`` with R a column-normalised Gaussian ring (``rim_sigma_m``,
+   same module, self excluded), and the loaded taxel reads that much more (zero sum: the module's
+   summed normal reading is kept);
 3. a 3x3 cross-axis coupling per taxel (identity + ``cross_axis_std`` off-diagonal, fixed by
    ``unit_seed``: it is a property of the sensor unit);
 4. hysteresis: a relative play operator (loading reads ``x (1 - h)``, unloading ``x (1 + h)``,
@@ -76,6 +80,9 @@ class TransducerParams:
     spread_sigma_m: float = 4.0e-3  # neighbour kernel width (same module only)
     poisson_frac: float = 0.03  # shear (N) per N of neighbouring normal load
     poisson_sigma_m: float = 4.0e-3
+    rim_frac: float = 0.6  # negative normal reading around a load: N of -z on the ring per N of normal load
+    #                        (moved onto the loaded taxel: the summed reading is unchanged)
+    rim_sigma_m: float = 4.0e-3  # width of the ring kernel (same module only)
     hysteresis_frac: float = 0.0106  # of reading (spec: 1.06 % FS on z, sensitivity H)
     noise_std_x_LSB: float = 2.09  # temporal noise at rest (uSPa44 noise study)
     noise_std_y_LSB: float = 2.10
@@ -88,16 +95,19 @@ class TransducerParams:
 
     def validate(self) -> None:
         for k in ("sensitivity_x_LSB_per_N", "sensitivity_y_LSB_per_N", "sensitivity_z_LSB_per_N",
-                  "spread_sigma_m", "poisson_sigma_m", "drift_tau_s"):
+                  "spread_sigma_m", "poisson_sigma_m", "rim_sigma_m", "drift_tau_s"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"field '{k}' must be > 0")
-        for k in ("sensitivity_spread_frac", "cross_axis_std", "spread_frac", "poisson_frac", "hysteresis_frac",
+        for k in ("sensitivity_spread_frac", "cross_axis_std", "spread_frac", "poisson_frac", "rim_frac",
+                  "hysteresis_frac",
                   "noise_std_x_LSB", "noise_std_y_LSB", "noise_std_z_LSB", "drift_std_x_LSB", "drift_std_y_LSB",
                   "drift_std_z_LSB"):
             if getattr(self, k) < 0:
                 raise ValueError(f"field '{k}' must be >= 0")
         if self.spread_frac > 1:
             raise ValueError("field 'spread_frac' must be <= 1")
+        if self.rim_frac > 1:
+            raise ValueError("field 'rim_frac' must be <= 1")
 
 
 def _read_taxel_csv(path: Path, what: str, parse) -> np.ndarray:
@@ -213,6 +223,7 @@ class Transducer:
     coupling: np.ndarray  # (368, 3, 3)
     spread: np.ndarray  # (368, 368)
     poisson: np.ndarray  # (368, 368, 2): shear_x/y per N of neighbour normal load
+    rim: np.ndarray | None = None  # (368, 368): -z reading per N of neighbour normal load (>= 0 entries)
     rng: np.random.Generator = field(default_factory=lambda: np.random.Generator(np.random.SFC64(0)))
     state: _State | None = None
     compiled: bool | None = None  # the compiled sample kernel (None: where available; False: NumPy reference)
@@ -244,8 +255,14 @@ class Transducer:
         unitv = diff / np.sqrt(np.maximum(d2, 1e-18))[..., None]
         pois = np.stack([np.einsum("ijk,ik->ij", unitv, lay.shear_x), np.einsum("ijk,ik->ij", unitv, lay.shear_y)],
                         axis=-1) * (params.poisson_frac * g)[..., None]
+        # negative rim: a normal load at j pulls the skin around it, whose taxels read -rim_frac N per N
+        # (Gaussian weights over the same module, self excluded) while j reads that much more, so
+        # the module's summed normal reading is unchanged (a sharpening, zero-sum kernel)
+        ring = np.where(off, np.exp(-d2 / (2 * params.rim_sigma_m ** 2)), 0.0)
+        cs = ring.sum(axis=0, keepdims=True)
+        rim = params.rim_frac * np.divide(ring, cs, out=np.zeros_like(ring), where=cs > 0)
         t = cls(params=params, spec=spec, baseline=baseline, sensitivity=sens, nominal_sensitivity=nom,
-                coupling=coup, spread=spread, poisson=pois)
+                coupling=coup, spread=spread, poisson=pois, rim=rim)
         t.reset(seed=seed)
         return t
 
@@ -340,6 +357,8 @@ class Transducer:
             from scipy.sparse.csgraph import connected_components
 
             link = (self.spread != 0) | (self.poisson != 0).any(axis=-1)
+            if self.rim is not None:
+                link |= self.rim != 0
             same = self.spec.layout.module_id[:, None] == self.spec.layout.module_id[None, :]
             _, module_of = connected_components(link | link.T | same, directed=False)
             sizes = np.bincount(module_of)
@@ -357,6 +376,9 @@ class Transducer:
                         V[:, ax, :, ax] = S
                     V[:, 0, :, 2] += PS[0]
                     V[:, 1, :, 2] += PS[1]
+                    if self.rim is not None:  # zero-sum: the ring's negative reading moves to the loaded taxel
+                        R = self.rim[np.ix_(idx, idx)]
+                        V[:, 2, :, 2] += np.diag(R.sum(axis=0)) - R
                     A = np.einsum("ica,iakb->ickb", self.coupling[idx], V) * self.sensitivity[idx][:, :, None, None]
                     maps.append(A.reshape(3 * size, 3 * size))
                 end = start + 3 * size * len(maps)
