@@ -294,8 +294,19 @@ def _shear_reference(field, stick, b, P, Fr, fn, ft):
     stick["anchor"][sub] = anchor
     stick["active"] = touch_all
     total[~touch] = 0.0
-    out[sub, 0] = (total * Frs[:, :, 0]).sum(1)
-    out[sub, 1] = (total * Frs[:, :, 1]).sum(1)
+    comp = np.stack([(total * Frs[:, :, 0]).sum(1), (total * Frs[:, :, 1]).sum(1)], axis=1)
+    if prm.engine_shear and prm.springs_redistribute:  # per link: the reading's net = the engine's force
+        slot = field.taxel_slot[sub]
+        for s_ in np.unique(slot):
+            on = (slot == s_) & touch
+            if not on.any():
+                continue
+            net = (total[on] - et[on]).sum(axis=0)  # world N
+            w = fn[sub][on] / fn[sub][on].sum()
+            comp[on] -= w[:, None] * np.stack([Frs[on, :, 0] @ net, Frs[on, :, 1] @ net], axis=1)
+        mag = np.linalg.norm(comp, axis=1)
+        comp *= np.where(mag > lim, lim / np.maximum(mag, 1e-300), 1.0)[:, None]
+    out[sub, 0], out[sub, 1] = comp[:, 0], comp[:, 1]
     return out, int(slip.sum())
 
 
@@ -425,3 +436,37 @@ def test_mesh_body_uses_the_paraboloid_fallback_like_the_reference(rigid_scene, 
         np.testing.assert_allclose(out[:, 2], want, atol=1e-12)
         checked += int(want.sum() > 0.5)
     assert checked > 30
+
+
+@pytest.mark.parametrize("redistribute", [True, False])
+def test_no_net_shear_without_tangential_load(rigid_scene, hand, redistribute):
+    """A plate pressed with 3 N and creeping at 0.76 mm/s with no tangential force (the engine reports
+    none) reads no net shear: the stick springs only redistribute the engine's tangential force. With
+    the springs adding to it, the creep winds them up to the friction cone."""
+    from twin.tactile.field import FieldParams
+
+    sc, cid = rigid_scene, rigid_scene.client_id
+    c, n, sx, sy = module_frame(sc, MODULE)
+    plate = make_box(cid, (0.002, 0.015, 0.015), c + n * 0.0025, mass_kg=0.05, friction=0.8)
+    only_collide_with(sc, plate, ["link_1.0"])
+    field = ContactField(cid, sc.hand_id, sc.link_index, hand, FieldParams(springs_redistribute=redistribute))
+    idx = hand.layout.module_indices[MODULE]
+    step = 0.76e-3 / 240  # m per physics step
+    net, worst = [], []
+    for i in range(240 * 3):
+        pos, orn = p.getBasePositionAndOrientation(plate, physicsClientId=cid)
+        if i > 120:
+            p.resetBasePositionAndOrientation(plate, list(np.array(pos) + sx * step), orn, physicsClientId=cid)
+            pos = p.getBasePositionAndOrientation(plate, physicsClientId=cid)[0]
+        p.applyExternalForce(plate, -1, list(map(float, -n * 3.0)), list(pos), p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        if i % 12 == 0:
+            out = field.compute([ref(plate, 0.8)])
+            if i > 240:
+                assert out[idx, 2].sum() == pytest.approx(3.0, rel=0.05)
+                net.append(np.linalg.norm(out[idx, :2].sum(axis=0)))
+                worst.append(np.linalg.norm(out[idx, :2], axis=1).max())
+    if redistribute:
+        assert max(net) < 0.01 and max(worst) < 0.01
+    else:  # the springs' wound-up force: the friction cone (0.8 x 0.5 x 3 N)
+        assert max(net) > 1.0

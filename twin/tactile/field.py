@@ -60,6 +60,11 @@ class FieldParams:
     soft_node_radius_m: float = 3.0e-3  # nodes within this distance of a taxel inform its indentation
     soft_margin_m: float = 0.5e-3  # contact margin between soft nodes and the skin (no load)
     engine_shear: bool = True  # add the engine's lateral friction (rigid) to the stick-slip spring
+    # rigid, with engine_shear: the springs only redistribute the engine's tangential force over a link's
+    # taxels (the reading's excess over it is taken off in proportion to the load; the stick-slip state is
+    # unchanged), so a press without tangential load reads no net shear, however the object creeps;
+    # False: the springs add to the engine's force
+    springs_redistribute: bool = True
     min_normal_N: float = 1e-4  # a taxel below this load is out of contact (spring released)
 
     def validate(self) -> None:
@@ -700,7 +705,8 @@ class ContactField:
         out = np.zeros((self.n + _ROW_PAD, 3))
         kernels.rigid_field(a, plan.local4, plan.kgeom, plan.kdims, plan.kern, plan.mu, plan.gidx, plan.seg_row,
                             plan.row_arr, self._r_act, self._r_anc, prm.contact_range_m, prm.min_normal_N,
-                            prm.shear_stiffness_N_per_m, prm.engine_shear, out, np.empty(plan.valid.shape))
+                            prm.shear_stiffness_N_per_m, prm.engine_shear, prm.engine_shear and prm.springs_redistribute,
+                            out, np.empty(plan.valid.shape))
         self._r_engaged.update(plan.rows)
         return out[:self.n]
 
@@ -881,12 +887,29 @@ class ContactField:
             spring *= 1.0 / (ks * ks)
             spring += P
             A = np.where(slip[:, None, :], spring, A)
+        if prm.engine_shear and prm.springs_redistribute:
+            u = self._redistribute(u, ue, S4, fn_t, lim)
         for r in rows:  # engaged exactly where in contact now
             act[r] = False
         act.reshape(-1)[plan.fidx] = touch
         self._r_engaged.update(rows)
         self._r_anc.reshape(-1)[plan.fidx3] = A
         return self._pack(plan, fnk, u)
+
+    def _redistribute(self, u: np.ndarray, ue: np.ndarray, S4: np.ndarray, fn_t: np.ndarray, lim: np.ndarray
+                      ) -> np.ndarray:
+        """The shear reading (K, 2, W) N of each segment with its net equal to the engine's tangential force:
+        the excess of the taxels' summed shear ``u`` over the engine's distributed force ``ue`` (field
+        frame vectors; ``S4`` (K, 3, 2, W) the ks-scaled shear axes) is taken off the taxels in proportion
+        to their loads ``fn_t`` (K, W) N, then each taxel is held in its friction cone ``lim`` (K, W) N.
+        The stick-slip state is not changed."""
+        ks = self.params.shear_stiffness_N_per_m
+        net = (S4 * (u - ue)[:, None, :, :]).sum(axis=2).sum(axis=2)  # (K, 3) x ks
+        tot = fn_t.sum(axis=1, keepdims=True)
+        wgt = np.where(tot > 0, fn_t / np.where(tot > 0, tot, 1.0), 0.0) * (1.0 / (ks * ks))  # (K, W)
+        u = u - (net[:, :, None, None] * S4).sum(axis=1) * wgt[:, None, :]
+        mag = np.sqrt((u * u).sum(axis=1))
+        return u * np.where(mag > lim, lim / np.maximum(mag, 1e-300), 1.0)[:, None, :]
 
     def _rigid_row(self, body_id: int) -> int:
         """Row of a rigid body in the stacked stick-slip state (``_r_act`` (B, 369), ``_r_anc`` (B, 3, 369))."""

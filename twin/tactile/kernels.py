@@ -85,7 +85,8 @@ def _sdf(geom: int, d: np.ndarray, x: float, y: float, z: float) -> float:
 def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.ndarray, kern: np.ndarray,
                 mu: np.ndarray, gidx: np.ndarray, seg_row: np.ndarray, body_rows: np.ndarray,
                 act: np.ndarray, anc: np.ndarray, contact_range_m: float, min_normal_N: float,
-                shear_k_N_per_m: float, engine_shear: bool, out: np.ndarray, fnk: np.ndarray) -> None:
+                shear_k_N_per_m: float, engine_shear: bool, redistribute: bool, out: np.ndarray,
+                fnk: np.ndarray) -> None:
     """One sample of the rigid contact field (see :meth:`twin.tactile.field.ContactField._loads` and
     ``_rigid_pack`` for the model; this is the same computation, segment by segment).
 
@@ -93,7 +94,9 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
     (K, W, W) N/m, ``mu`` (K, W), ``gidx`` (K, W) (368 on padding) from the plan; ``geom`` (K,) and
     ``dims`` (K, 3) the analytic shape of each segment's body in its field frame; ``seg_row`` (K,)
     the stick-state row of each segment, ``body_rows`` the rows of the loaded bodies; ``act``
-    (B, 369) bool and ``anc`` (B, 3, 369) m the stick-slip state (updated in place). Writes the
+    (B, 369) bool and ``anc`` (B, 3, 369) m the stick-slip state (updated in place); ``redistribute``:
+    the reading's net per segment is set to the engine's force (``FieldParams.springs_redistribute``,
+    see ``ContactField._redistribute``; the state is not affected). Writes the
     loads into ``out`` (369, 3) N (added: x, y shear, z normal; row 368 is scratch) and the spread
     normal loads into ``fnk`` (K, W) N.
     """
@@ -105,6 +108,7 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
     gs = np.empty(W)
     srt = np.empty(W)
     depth = np.empty(W)
+    U = np.empty((3, W))
     prev = np.empty((K, W), np.bool_)  # spring engaged before this sample
     for k in range(K):
         for w in range(W):
@@ -157,6 +161,8 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
             fnk[k, w] = s
         # stick-slip shear along (sx, sy)
         row = seg_row[k]
+        fx = fy = fz = 0.0  # (redistribute) the segment's shear minus the engine's force, field frame x ks
+        tot = 0.0
         for w in range(W):
             t = gidx[k, w]
             f = fnk[k, w]
@@ -192,9 +198,32 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
             anc[row, 0, t] = ax
             anc[row, 1, t] = ay
             anc[row, 2, t] = az
+            U[0, w], U[1, w], U[2, w] = u0, u1, cone
+            if redistribute:
+                v0, v1 = u0 - e0, u1 - e1
+                fx += X[0, c0] * v0 + X[0, c1] * v1
+                fy += X[1, c0] * v0 + X[1, c1] * v1
+                fz += X[2, c0] * v0 + X[2, c1] * v1
+                tot += fn_t
+        inv_k2 = 1.0 / (shear_k_N_per_m * shear_k_N_per_m)
+        for w in range(W):
+            t = gidx[k, w]
+            u0, u1 = U[0, w], U[1, w]
+            if redistribute:  # net = the engine's force; each taxel held in its cone
+                f = fnk[k, w]
+                fn_t = f if f > min_normal_N else 0.0
+                wgt = (fn_t / tot if tot > 0 else 0.0) * inv_k2
+                c0, c1 = W + w, 2 * W + w
+                u0 = u0 - (fx * X[0, c0] + fy * X[1, c0] + fz * X[2, c0]) * wgt
+                u1 = u1 - (fx * X[0, c1] + fy * X[1, c1] + fz * X[2, c1]) * wgt
+                mag = np.sqrt(u0 * u0 + u1 * u1)
+                if mag > U[2, w]:
+                    sc = U[2, w] / max(mag, 1e-300)
+                    u0 *= sc
+                    u1 *= sc
             out[t, 0] += u0
             out[t, 1] += u1
-            out[t, 2] += f
+            out[t, 2] += fnk[k, w]
 
 
 @_jit
@@ -271,7 +300,7 @@ def warm_up() -> float:
     act = np.zeros((1, 369), np.bool_)
     rigid_field(a, np.zeros((1, 4, 4 * W)), np.full(1, GEOM_BOX, np.int64), np.ones((1, 3)), np.zeros((1, W, W)),
                 np.zeros((1, W)), np.full((1, W), 368, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
-                act, np.zeros((1, 3, 369)), 4e-3, 1e-4, 2000.0, True, np.zeros((369, 3)), np.zeros((1, W)))
+                act, np.zeros((1, 3, 369)), 4e-3, 1e-4, 2000.0, True, True, np.zeros((369, 3)), np.zeros((1, W)))
     z = np.zeros(3)
     transduce_sample(z, np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9), z, 0.01, z, z, np.ones(3),
                      np.zeros(3), np.zeros(3, np.uint16), np.zeros(3))
