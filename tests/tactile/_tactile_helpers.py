@@ -42,3 +42,24 @@ def winkler_loads(gaps: np.ndarray, force: float, k: float) -> np.ndarray:
     load = k * np.maximum(0.0, d0 - g)
     s = load.sum()
     return load * (force / s) if s > 0 else load
+
+
+def pressed_sponge(scene, vtk_dir, module: str = "10", young_Pa: float = 1000.0, start_m: float = 0.015):
+    """A 12 x 25 x 25 mm sponge above ``module`` whose far face is anchored to a pusher held by a fixed
+    constraint at ``start_m`` along the module normal (move it with ``p.changeConstraint``).
+    Returns (sponge, constraint, start (3,) m, module normal (3,))."""
+    from twin.tactile.scenes import make_sponge, module_frame, write_box_vtk
+
+    cid = scene.client_id
+    c, n, _, _ = module_frame(scene, module)
+    vtk = write_box_vtk(vtk_dir / "sponge.vtk", (0.012, 0.025, 0.025), (3, 5, 5))
+    sp = make_sponge(cid, vtk, c + n * 0.007, young_Pa=young_Pa)
+    nodes = np.array(p.getMeshData(sp, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
+    far = np.flatnonzero((nodes - c) @ n > ((nodes - c) @ n).max() - 1e-4)
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.001, 0.013, 0.013], physicsClientId=cid)
+    start = c + n * start_m
+    pusher = p.createMultiBody(0.1, col, basePosition=list(start), physicsClientId=cid)
+    cst = p.createConstraint(pusher, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], list(start), physicsClientId=cid)
+    for k in far:
+        p.createSoftBodyAnchor(sp, int(k), pusher, -1, physicsClientId=cid)
+    return sp, cst, start, n

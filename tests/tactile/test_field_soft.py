@@ -6,7 +6,9 @@ import pybullet as p
 import pytest
 
 from twin.tactile.field import BodyRef, ContactField
-from twin.tactile.scenes import make_hand_scene, make_sponge, module_frame, write_box_vtk
+from twin.tactile.scenes import make_hand_scene
+
+from _tactile_helpers import pressed_sponge
 
 MODULE = "10"
 
@@ -16,17 +18,7 @@ def sponge_run(hand, tmp_path_factory):
     """Press a 12 mm sponge onto module 10 in 0.2 mm steps; record forces of soft and rigid models."""
     sc = make_hand_scene(hand, deformable=True, timestep_s=0.004)
     cid = sc.client_id
-    c, n, _, _ = module_frame(sc, MODULE)
-    vtk = write_box_vtk(tmp_path_factory.mktemp("sponge") / "sponge.vtk", (0.012, 0.025, 0.025), (3, 5, 5))
-    sp = make_sponge(cid, vtk, c + n * 0.007, young_Pa=1000.0)
-    nodes = np.array(p.getMeshData(sp, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
-    far = np.flatnonzero((nodes - c) @ n > ((nodes - c) @ n).max() - 1e-4)
-    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.001, 0.013, 0.013], physicsClientId=cid)
-    start = c + n * 0.015
-    pusher = p.createMultiBody(0.1, col, basePosition=list(start), physicsClientId=cid)
-    cst = p.createConstraint(pusher, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], list(start), physicsClientId=cid)
-    for k in far:
-        p.createSoftBodyAnchor(sp, int(k), pusher, -1, physicsClientId=cid)
+    sp, cst, start, n = pressed_sponge(sc, tmp_path_factory.mktemp("sponge"), MODULE)
     soft = ContactField(cid, sc.hand_id, sc.link_index, hand)
     rigid = ContactField(cid, sc.hand_id, sc.link_index, hand)
     soft.capture_soft_rest(sp)

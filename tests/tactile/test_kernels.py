@@ -14,7 +14,7 @@ from twin.tactile.field import ContactField
 from twin.tactile.scenes import make_box, make_sphere, module_frame, only_collide_with
 from twin.tactile.transducer import Transducer, load_transducer
 
-from _tactile_helpers import ref
+from _tactile_helpers import pressed_sponge, ref
 
 pytestmark = pytest.mark.skipif(not kernels.enabled(), reason="numba is not installed")
 MODULE = "10"
@@ -138,9 +138,10 @@ def test_the_reference_path_can_be_selected():
     assert out.stdout.split() == ["False", "False"]
 
 
-def test_warm_up_compiles_both_kernels():
+def test_warm_up_compiles_every_kernel():
     assert kernels.warm_up() >= 0.0
-    for fn in (kernels.rigid_field, kernels.transduce_sample, kernels.predict_block):
+    for fn in (kernels.rigid_field, kernels.transduce_sample, kernels.predict_block, kernels.taxel_poses,
+               kernels.soft_indent):
         assert fn.signatures, fn
 
 
@@ -158,3 +159,30 @@ def test_with_calibration_rebuilds_the_kernel_maps():
     t2.reset(seed=4)
     ref_t.reset(seed=4)
     np.testing.assert_array_equal(t2.sample(f, 0.05)[0], ref_t.sample(f, 0.05)[0])
+
+
+def test_compiled_soft_field_equals_reference(hand, tmp_path):
+    """A sponge pressed onto a module (taxel poses, the indentation from the deformed mesh, the skin
+    spread and the soft stick-slip): compiled and reference fields agree sample by sample."""
+    from twin.tactile.field import BodyRef
+    from twin.tactile.scenes import make_hand_scene
+
+    sc = make_hand_scene(hand, deformable=True, timestep_s=0.004)
+    cid = sc.client_id
+    sp, cst, start, n = pressed_sponge(sc, tmp_path, MODULE, start_m=0.0145)
+    fast, slow = _pair(sc, hand)
+    for f in (fast, slow):
+        f.capture_soft_rest(sp)
+    for a, b in zip(fast.taxel_world(), slow.taxel_world()):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    bodies = [BodyRef(sp, True, 300.0, 0.8)]
+    loaded = 0
+    for k in range(14):
+        p.changeConstraint(cst, list(start - n * k * 0.0002), maxForce=100, physicsClientId=cid)
+        for _ in range(10):
+            p.stepSimulation(physicsClientId=cid)
+        got, want = fast.compute(bodies), slow.compute(bodies)
+        np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
+        loaded += int(want[:, 2].sum() > 1e-3)
+    p.disconnect(physicsClientId=cid)
+    assert loaded > 6

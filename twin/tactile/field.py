@@ -415,6 +415,8 @@ class ContactField:
         lut[self.links + 1] = np.arange(len(self.links))
         self._slot_lut = lut.tolist()
         self._slot_idx = [self.link_taxels[int(l)] for l in self.links]  # taxels of each slot
+        self._slot_arr = np.ascontiguousarray(self.taxel_slot, dtype=np.int64)
+        self._child_links = [int(l) for l in self.links if l >= 0]  # the links are ascending: the palm is slot 0
         # per slot, for the plans: its taxels, its (4, 4, n) homogeneous local block (see _Plan.local4;
         # the shear axes scaled by the shear stiffness), its kernel x skin stiffness, its skin friction
         self._slot_data = []
@@ -470,6 +472,17 @@ class ContactField:
 
     def taxel_world(self) -> tuple[np.ndarray, np.ndarray]:
         """World taxel positions (368, 3) m and frames (368, 3, 3) (columns sx, sy, n); also in ``last_world``."""
+        if self.compiled:  # the link poses as one (L, 7) array, the rest in one compiled call
+            child = self._child_links
+            rows = [st[4] + st[5] for st in p.getLinkStates(self.hand, child, computeForwardKinematics=1,
+                                                             physicsClientId=self.cid)]
+            if len(child) < len(self.links):
+                lp, lo = self._palm_pose()
+                rows.insert(0, tuple(lp) + tuple(lo))
+            P, Fr = np.empty((self.n, 3)), np.empty((self.n, 3, 3))
+            kernels.taxel_poses(np.array(rows), self._slot_arr, self._local_stack, P, Fr)
+            self.last_world = (P, Fr)
+            return P, Fr
         pos, rot = self._link_poses(self.links.tolist())
         M = rot[self.taxel_slot] @ self._local_stack  # (368, 3, 4): position, sx, sy, n
         P = M[:, :, 0] + pos[self.taxel_slot]
@@ -962,6 +975,13 @@ class ContactField:
             self.capture_soft_rest(b.body_id)
         rest = self._soft_rest[b.body_id].rest
         r = prm.soft_node_radius_m
+        ks, ko = prm.skin_stiffness_N_per_m, b.stiffness_N_per_m
+        keff = ks if not np.isfinite(ko) else ks * ko / (ks + ko)
+        if self.compiled:
+            nearest = np.empty(self.n, np.int64)
+            if kernels.soft_indent(nodes, rest, P, Fr, r, prm.soft_margin_m, keff, fn, nearest):
+                self._soft_spread(fn)
+            return fn, ft, nearest
         lo, hi = nodes.min(axis=0) - r, nodes.max(axis=0) + r
         cand = np.flatnonzero(((P >= lo) & (P <= hi)).all(axis=1))
         nearest = np.full(self.n, -1)
@@ -985,17 +1005,17 @@ class ContactField:
         wsum = w.sum(axis=1)
         indent = np.where(wsum > 1e-12, (w * np.maximum(push, 0.0)).sum(axis=1) / np.maximum(wsum, 1e-12), 0.0)
         indent = np.maximum(indent - prm.soft_margin_m, 0.0)
-        ks, ko = prm.skin_stiffness_N_per_m, b.stiffness_N_per_m
-        keff = ks if not np.isfinite(ko) else ks * ko / (ks + ko)
-        loads = keff * indent
-        fn[cand] = loads
-        # spread per link (force-conserving), vectorised per contacted link
-        for slot in np.unique(self.taxel_slot[cand[loads > 0]]):
+        fn[cand] = keff * indent
+        self._soft_spread(fn)
+        nearest[cand] = d2.argmin(axis=1)
+        return fn, ft, nearest
+
+    def _soft_spread(self, fn: np.ndarray) -> None:
+        """The skin spread of soft loads ``fn`` (368,) N, in place, on the links that carry load (force-conserving)."""
+        for slot in np.unique(self.taxel_slot[fn > 0]):
             l = int(self.links[slot])
             idx = self.link_taxels[l]
             fn[idx] = self.spread[l] @ fn[idx]
-        nearest[cand] = d2.argmin(axis=1)
-        return fn, ft, nearest
 
     def _soft_shear(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray, fn: np.ndarray, ft: np.ndarray,
                     nearest: np.ndarray) -> np.ndarray:
