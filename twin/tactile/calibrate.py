@@ -14,6 +14,7 @@ baseline). The result is a transducer TOML next to its data files, usable as
 """
 from __future__ import annotations
 
+import glob
 import json
 import os
 from dataclasses import dataclass, replace
@@ -82,23 +83,29 @@ def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | N
         return counts, forces, models
 
 
-def load_recording(sources: list[str | os.PathLike]) -> Recording:
-    """Read xela JSON frames / JSON-lines recordings / trial files (files, directories or globs)."""
-    from twin.data.trial import read_trial
-
+def expand_paths(sources: list[str | os.PathLike], suffixes: tuple[str, ...], what: str = "recordings") -> list[Path]:
+    """The files named, found below folders (by suffix) or matched by globs, sorted per source."""
     paths: list[Path] = []
     for s in sources:
         p = Path(s)
         if p.is_dir():
-            paths += sorted(q for q in p.rglob("*") if q.suffix in (".json", ".jsonl", ".h5"))
+            paths += sorted(q for q in p.rglob("*") if q.suffix in suffixes)
         elif any(ch in str(s) for ch in "*?["):
-            paths += sorted(Path().glob(str(s)))
+            paths += sorted(Path(q) for q in glob.glob(str(s)))
         elif p.is_file():
             paths.append(p)
         else:
             raise CalibrationError(f"{s}: no such file, directory or glob match")
     if not paths:
-        raise CalibrationError(f"no recordings found in {list(map(str, sources))}")
+        raise CalibrationError(f"no {what} found in {list(map(str, sources))}")
+    return paths
+
+
+def load_recording(sources: list[str | os.PathLike]) -> Recording:
+    """Read xela JSON frames / JSON-lines recordings / trial files (files, directories or globs)."""
+    from twin.data.trial import read_trial
+
+    paths = expand_paths(sources, (".json", ".jsonl", ".h5"))
     counts: list[np.ndarray] = []
     forces: list[np.ndarray | None] = []
     models: dict[str, str] = {}
@@ -148,6 +155,7 @@ class CalibrationReport:
     noise_std_LSB: list[float] | None  # fitted per axis (median over taxels), None if too few frames
     sensitivity_LSB_per_N: list[float] | None  # median fitted per axis
     sensitivity_fitted_taxels: int
+    modules: dict | None = None  # the module model fit (twin.tactile.module_fit), if module recordings were given
 
     def to_dict(self) -> dict:
         d = config_to_dict(self)
@@ -155,10 +163,15 @@ class CalibrationReport:
         return d
 
 
-def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLike,
+def calibrate(name: str, rest: list[str | os.PathLike] | None, out_dir: str | os.PathLike,
               loaded: list[str | os.PathLike] | None = None,
-              base: str | os.PathLike | None = None) -> CalibrationReport:
-    """Fit a transducer from real recordings; writes ``<out>/<name>.toml`` and its CSV files (atomic)."""
+              base: str | os.PathLike | None = None, modules: list[str | os.PathLike] | None = None,
+              test: list[str] | None = None, holdout: int | None = None) -> CalibrationReport:
+    """Fit a transducer from real recordings; writes ``<out>/<name>.toml`` and its CSV files (atomic).
+
+    ``modules``: 4x4 module recordings (see :mod:`twin.tactile.module_fit`); the module model's global
+    parameters are fitted on them (held out: ``test`` name globs, else ``holdout`` of them) and a
+    report ``<name>.report.{json,md,png}`` is written. Without ``rest`` the base baseline is kept."""
     from twin.assets import asset_dir
 
     if not name or any(c in name for c in "/\\ "):
@@ -166,6 +179,13 @@ def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLi
     out = Path(out_dir)
     base_path = Path(base) if base else asset_dir("calibration") / DEFAULT_CONFIG
     params = load_config(TransducerParams, base_path)
+    if modules:
+        from twin.tactile.module_report import calibrate_modules
+
+        return calibrate_modules(name, out, base_path, params, modules, rest=rest, loaded=loaded, test=test,
+                                 holdout=holdout)
+    if not rest:
+        raise CalibrationError("nothing to fit: give rest recordings and/or module recordings")
     rec = load_recording(rest)
     lrec = load_recording(loaded) if loaded else None  # every input is read before anything is written
     if lrec is not None:

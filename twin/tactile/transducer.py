@@ -388,6 +388,22 @@ class Transducer:
             self._blk_cache = (perm3, np.argsort(perm3), groups)
         return self._blk_cache
 
+    def module_block(self, taxels: np.ndarray) -> np.ndarray:
+        """The linear map (3 m, 3 m) LSB/N of the block holding the server taxels ``taxels`` (m,), rows
+        and columns flattened ``(taxel, axis)`` in the given taxel order (spread, Poisson shear, rim,
+        coupling and sensitivity, as :meth:`_blocks` applies them). ValueError if the taxels are not
+        exactly one block."""
+        perm3, _, groups = self._blk_cache or self._blocks()
+        want = np.asarray(taxels)
+        for s, _, n, d, maps in groups:
+            for b in range(n):
+                tax = perm3[s + b * d:s + (b + 1) * d:3] // 3
+                if len(tax) == len(want) and set(tax.tolist()) == set(want.tolist()):
+                    pos = {int(t): k for k, t in enumerate(tax)}
+                    order = (3 * np.array([pos[int(t)] for t in want])[:, None] + np.arange(3)).ravel()
+                    return maps[b][np.ix_(order, order)]
+        raise ValueError("taxels are not exactly one block of the transducer")
+
     def _kernel_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`_blocks` for :func:`kernels.transduce_sample`: ``perm3`` (1104,), ``blocks`` (nb, 3)
         int64 (start in the grouped order, 3 m, start in ``maps``) and the flat maps (cached with them)."""
