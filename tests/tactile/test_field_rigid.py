@@ -228,10 +228,15 @@ def rigid_normal_reference(self, b, P, Fr, cps=None):
     touched = [int(l) for l in np.unique(link) if int(l) in self.link_taxels]
     if not touched:
         return fn, ft
-    # signed distances of every touched link's taxels to the body in one vectorised call
+    # each taxel's cell points (FieldParams.cell_samples): P + c (ox sx + oy sy), (368, Q, 3)
+    off = self._cell_off
+    Q = len(off)
+    Pq = P[:, None, :] + self.cell_m[:, None, None] * (off[None, :, 0, None] * Fr[:, None, :, 0]
+                                                        + off[None, :, 1, None] * Fr[:, None, :, 1])
+    # signed distances of every touched link's cell points to the body in one vectorised call
     idx_all = np.concatenate([self.link_taxels[l] for l in touched])
-    gaps_all = self._sdf(b.body_id, P[idx_all])
-    offsets = np.cumsum([0] + [len(self.link_taxels[l]) for l in touched])
+    gaps_all = self._sdf(b.body_id, Pq[idx_all].reshape(-1, 3))
+    offsets = Q * np.cumsum([0] + [len(self.link_taxels[l]) for l in touched])
     for k, l in enumerate(touched):
         idx = self.link_taxels[l]
         sel = link == l
@@ -243,19 +248,19 @@ def rigid_normal_reference(self, b, P, Fr, cps=None):
         n_c /= max(np.linalg.norm(n_c), 1e-12)
         gaps = None if gaps_all is None else gaps_all[offsets[k]:offsets[k + 1]]
         if gaps is None:  # paraboloid around the nearest contact point
-            rel = P[idx, None, :] - pa[sel][None, :, :]
+            rel = Pq[idx].reshape(-1, 3)[:, None, :] - pa[sel][None, :, :]
             along = rel @ n_c
             lat2 = (rel ** 2).sum(-1) - along ** 2
             gaps = (-along + lat2 / (2 * prm.fallback_radius_m)).min(axis=1)
         normals = Fr[idx, :, 2]
-        facing = normals @ n_c
+        facing = np.repeat(normals @ n_c, Q)
         gaps = np.where(facing > 0.2, gaps, np.inf)
         near = gaps - gaps.min() <= prm.contact_range_m
         if not near.any():
             continue
-        loads = np.zeros(len(idx))
-        loads[near] = winkler_loads(gaps[near], max(Fn, 0.0), prm.skin_stiffness_N_per_m)
-        loads = self.spread[l] @ loads
+        loads = np.zeros(len(idx) * Q)  # each cell point a spring of k / Q
+        loads[near] = winkler_loads(gaps[near], max(Fn, 0.0), prm.skin_stiffness_N_per_m / Q)
+        loads = self.spread[l] @ loads.reshape(len(idx), Q).sum(axis=1)
         fn[idx] += loads
         if prm.engine_shear and Fn > 0:
             w = loads / loads.sum() if loads.sum() > 0 else loads
@@ -470,3 +475,30 @@ def test_no_net_shear_without_tangential_load(rigid_scene, hand, redistribute):
         assert max(net) < 0.01 and max(worst) < 0.01
     else:  # the springs' wound-up force: the friction cone (0.8 x 0.5 x 3 N)
         assert max(net) > 1.0
+
+
+def test_the_pressed_patch_grows_with_the_load(hand):
+    """A finger-sized sphere (8 mm radius) pressed on the middle of a 4 x 4 module: at 3 N it loads the
+    four centre taxels, at 10 N the ring around them too (the skin's cells are loaded where the contact
+    patch reaches into them); the force is conserved."""
+    from twin.tactile.scenes import make_hand_scene
+
+    lay = hand.layout
+    idx = lay.module_indices[MODULE]
+    lit = {}
+    for force_N in (3.0, 10.0):
+        sc = make_hand_scene(hand)
+        cid = sc.client_id
+        pos, rot = link_pose(cid, sc.hand_id, sc.link_index["link_1.0"])
+        P = lay.pos_m[idx] @ rot.T + pos
+        n = (lay.normal[idx] @ rot.T).mean(axis=0)
+        n /= np.linalg.norm(n)
+        s = make_sphere(cid, 0.008, P.mean(axis=0) + n * 0.008, mass_kg=0.05)
+        only_collide_with(sc, s, ["link_1.0"])
+        push(sc, s, lambda i: -n * force_N, 150)
+        out = ContactField(cid, sc.hand_id, sc.link_index, hand).compute([ref(s)])
+        p.disconnect(physicsClientId=cid)
+        fz = out[idx, 2]
+        assert fz.sum() == pytest.approx(force_N, rel=0.05)
+        lit[force_N] = int((fz > 0.02 * fz.max()).sum())
+    assert lit[3.0] == 4 and lit[10.0] > lit[3.0]

@@ -5,7 +5,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from twin.tactile.field import BodyRef, ContactField
+from twin.tactile.field import BodyRef, ContactField, FieldParams
 from twin.tactile.scenes import make_hand_scene
 
 from _tactile_helpers import pressed_sponge
@@ -56,5 +56,6 @@ def test_soft_below_rigid_at_same_indentation(sponge_run):
     _, f_soft, f_rigid, _ = sponge_run
     pressed = f_rigid > 0
     assert (f_soft[pressed] < f_rigid[pressed]).all()
-    # series springs: k_eff / k_skin = 300 / (5000 + 300)
-    np.testing.assert_allclose(f_soft[pressed] / f_rigid[pressed], 300 / 5300, rtol=1e-6)
+    # series springs: k_eff / k_skin = 300 / (k_skin + 300)
+    ks = FieldParams().skin_stiffness_N_per_m
+    np.testing.assert_allclose(f_soft[pressed] / f_rigid[pressed], 300 / (ks + 300), rtol=1e-6)

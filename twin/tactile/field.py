@@ -13,7 +13,9 @@ links/bodies). :class:`FieldParams` are read when the field is built:
   ``skin_stiffness_N_per_m``; the object surface (exact signed distance for sphere / box /
   cylinder / capsule / plane collision shapes, a paraboloid around the contact points
   otherwise) sinks into the skin by the depth at which the springs carry the engine's normal
-  force. The shapes are those of the link that carries them: the base, or for a body whose base
+  force; each taxel's spring is its cell (one pitch wide) sampled at ``cell_samples`` x
+  ``cell_samples`` points, so a contact patch that grows with the load loads the taxels at its edge
+  partly (a flat press is unchanged). The shapes are those of the link that carries them: the base, or for a body whose base
   has none the one link that has (the table's lawn box is link 0, whose pose follows the
   retracting joint). Then a Gaussian skin-spread kernel (``spread_sigma_m``, column-normalised) smooths
   the load over neighbouring taxels. Both steps conserve the force: the taxel normal loads of a
@@ -51,11 +53,16 @@ GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_MESH, GEOM_PLANE, GEOM_CAPSULE = 2, 3
 class FieldParams:
     """Skin mechanics of the contact field (see the module docstring)."""
 
-    skin_stiffness_N_per_m: float = 5000.0  # normal spring of one taxel cell (silicone skin)
+    skin_stiffness_N_per_m: float = 2000.0  # normal spring of one taxel cell: E A / h of the silicone skin
+    #                                         (E ~0.3 MPa, a 4.7 mm cell, h ~3.5 mm: ~1900 N/m)
     shear_stiffness_N_per_m: float = 2000.0  # tangential spring of one taxel cell
     spread_sigma_m: float = 1.5e-3  # Gaussian spread of load over neighbouring taxels (same link); with the
     #                                 transducer's rim, a partial press lights the patch as on real modules
     contact_range_m: float = 4.0e-3  # taxels farther than this from the object surface carry no load
+    # rigid: each taxel's Winkler load is averaged over an n x n grid of points across its cell (one
+    # pitch wide), so a contact patch that grows with the load loads the taxels at its edge partly;
+    # 1: the load at the taxel centre only
+    cell_samples: int = 3
     fallback_radius_m: float = 0.01  # surface curvature radius assumed for mesh shapes
     soft_node_radius_m: float = 3.0e-3  # nodes within this distance of a taxel inform its indentation
     soft_margin_m: float = 0.5e-3  # contact margin between soft nodes and the skin (no load)
@@ -72,6 +79,8 @@ class FieldParams:
                      "fallback_radius_m", "soft_node_radius_m"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"field '{name}' must be > 0")
+        if not 1 <= int(self.cell_samples) <= 7 or int(self.cell_samples) != self.cell_samples:
+            raise ValueError("field 'cell_samples' must be an integer in 1..7")
         if self.soft_margin_m < 0 or self.min_normal_N < 0:
             raise ValueError("fields 'soft_margin_m' and 'min_normal_N' must be >= 0")
 
@@ -323,7 +332,8 @@ class _Plan(NamedTuple):
     gxy: np.ndarray  # (K, 2, W) flat index 3 gidx + axis (shear x, y) into a (369, 3) output
     kern: np.ndarray  # (K, W, W) N/m per-segment skin-spread kernel x skin stiffness (0 on padding)
     mu: np.ndarray  # (K, W) friction coefficient object x skin link (0 on padding)
-    inv_m: np.ndarray  # (W,) 1 / (1..W) (Winkler: one over the number of loaded taxels)
+    inv_m: np.ndarray  # (W Q,) 1 / (1..W Q) (Winkler: one over the number of loaded cell points, Q per taxel)
+    cell: np.ndarray  # (K, W) m cell width of each taxel (0 on padding)
     sdf: tuple  # (k0, k1, geom, dims (k1 - k0, D), box half extents (k1 - k0, 3, 1) m or None) runs of
     #             segments with one analytic shape of one kind (dims per segment), or (k0, k1, -1, body
     #             position, None) for a general body
@@ -416,6 +426,14 @@ class ContactField:
         self._slot_lut = lut.tolist()
         self._slot_idx = [self.link_taxels[int(l)] for l in self.links]  # taxels of each slot
         self._slot_arr = np.ascontiguousarray(self.taxel_slot, dtype=np.int64)
+        # cell width of each taxel: the distance to its nearest neighbour on the same module
+        same = lay.module_id[:, None] == lay.module_id[None, :]
+        dist = np.linalg.norm(self.pos_local[:, None] - self.pos_local[None], axis=-1)
+        dist = np.where(same & ~np.eye(self.n, dtype=bool), dist, np.inf).min(axis=1)
+        self.cell_m = np.where(np.isfinite(dist), dist, np.median(dist[np.isfinite(dist)]))
+        q = int(self.params.cell_samples)
+        g = (np.arange(q) - (q - 1) / 2) / q  # cell-point offsets, in cell widths
+        self._cell_off = np.ascontiguousarray(np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2))
         self._child_links = [int(l) for l in self.links if l >= 0]  # the links are ascending: the palm is slot 0
         # per slot, for the plans: its taxels, its (4, 4, n) homogeneous local block (see _Plan.local4;
         # the shear axes scaled by the shear stiffness), its kernel x skin stiffness, its skin friction
@@ -716,7 +734,8 @@ class ContactField:
             self._release([b for j, b in enumerate(rigid) if j not in plan.geoms])
         prm = self.params
         out = np.zeros((self.n + _ROW_PAD, 3))
-        kernels.rigid_field(a, plan.local4, plan.kgeom, plan.kdims, plan.kern, plan.mu, plan.gidx, plan.seg_row,
+        kernels.rigid_field(a, plan.local4, plan.kgeom, plan.kdims, plan.kern, plan.mu, plan.gidx, plan.cell,
+                            self._cell_off, plan.seg_row,
                             plan.row_arr, self._r_act, self._r_anc, prm.contact_range_m, prm.min_normal_N,
                             prm.shear_stiffness_N_per_m, prm.engine_shear, prm.engine_shear and prm.springs_redistribute,
                             out, np.empty(plan.valid.shape))
@@ -745,6 +764,7 @@ class ContactField:
         gidx = np.full((K, W), self.n, np.int64)
         kern = np.zeros((K, W, W))
         mu = np.zeros((K, W))
+        cell = np.zeros((K, W))
         for k, (s, j) in enumerate(zip(seg_slot, seg_body)):  # once per new set of segments, not per sample
             idx, blk, kr, fr = self._slot_data[s]
             n = len(idx)
@@ -752,6 +772,7 @@ class ContactField:
             gidx[k, :n] = idx
             kern[k, :n, :n] = kr
             mu[k, :n] = fr * rigid[j].friction
+            cell[k, :n] = self.cell_m[idx]
         valid = gidx < self.n
         bodies = tuple(sorted(set(seg_body)))
         geoms = {j: self._geom(rigid[j].body_id) for j in bodies}
@@ -784,7 +805,7 @@ class ContactField:
                      bodies=bodies, geoms=geoms, W=W, local4=np.ascontiguousarray(local.reshape(K, 4, 4 * W)),
                      valid=valid, gidx=gidx, distinct=len(set(seg_slot)) == len(seg_slot),
                      gz=3 * gidx + 2, gxy=3 * gidx[:, None, :] + np.arange(2)[None, :, None], kern=kern, mu=mu,
-                     inv_m=1.0 / np.arange(1, W + 1), sdf=tuple(
+                     inv_m=1.0 / np.arange(1, W * len(self._cell_off) + 1), cell=cell, sdf=tuple(
                          (k0, k1, gk, dims, 0.5 * dims[:, :3, None] if gk == GEOM_BOX else None)
                          for k0, k1, gk, dims in runs),
                      rows=tuple(rowmap[j] for j in bodies), fidx=seg_row[:, None] * n1 + gidx,
@@ -806,15 +827,21 @@ class ContactField:
         (all segments at once), then smoothed by the link's skin kernel (force-conserving).
         """
         prm = self.params
-        W = plan.W
+        W, Q = plan.W, len(self._cell_off)
         P = X[:, :3, :W]
+        if Q > 1:  # the cell points of every taxel: P + c (ox sx + oy sy), (K, 3, W Q)
+            K = len(P)
+            S = X[:, :3, W:3 * W] * (1.0 / prm.shear_stiffness_N_per_m)
+            cw = plan.cell[:, None, :, None]
+            P = (P[..., None] + S[:, :, :W, None] * (cw * self._cell_off[:, 0])
+                 + S[:, :, W:, None] * (cw * self._cell_off[:, 1])).reshape(K, 3, W * Q)
         runs = plan.sdf
         if len(runs) == 1 and runs[0][2] == GEOM_BOX:  # boxes only (e.g. a box and the table's box)
             gaps = _box_sdf(runs[0][4], P)
         elif len(runs) == 1 and runs[0][2] >= 0:
             gaps = sdf_geom(runs[0][2], runs[0][3], P, axis=-2)
         else:
-            gaps = np.empty(plan.valid.shape)
+            gaps = np.empty((P.shape[0], P.shape[2]))  # (K, W Q)
             for k0, k1, gk, dims, half in runs:
                 if gk == GEOM_BOX:
                     gaps[k0:k1] = _box_sdf(half, P[k0:k1])
@@ -823,7 +850,8 @@ class ContactField:
                 else:
                     gaps[k0:k1] = self._gaps_general(rigid, plan, k0, k1, dims, P[k0:k1], vb, points, inv)
         # only taxels facing the object (padding has a zero normal) within range of the closest one
-        gaps = np.where(X[:, 3, 3 * W:] > 0.2, gaps, np.inf)
+        facing = X[:, 3, 3 * W:] > 0.2
+        gaps = np.where(np.repeat(facing, Q, axis=1) if Q > 1 else facing, gaps, np.inf)
         lim = gaps.min(axis=1, keepdims=True)
         lim += prm.contact_range_m  # a segment facing away: inf, all its gaps stay inf
         gs = np.where(gaps > lim, np.inf, gaps)
@@ -831,10 +859,12 @@ class ContactField:
         # smallest gaps needs d0_m = (Fn / k + their sum) / m; every d0_m >= d0 with equality for the
         # true m: d0 = min_m d0_m. The loads k (d0 - g)+ then go through the link's kernel (k folded in).
         d0 = np.cumsum(np.sort(gs, axis=1), axis=1)
-        d0 += a[:, 34:35]
+        d0 += a[:, 34:35] * Q  # each cell point is a spring of k / Q
         d0 *= plan.inv_m
         depth = d0.min(axis=1, keepdims=True, initial=1e300) - gs  # no facing taxel: 1e300 - inf = -inf
         np.maximum(depth, 0.0, out=depth)
+        if Q > 1:  # the taxel's load: k times its cell's mean depth
+            depth = depth.reshape(len(depth), W, Q).mean(axis=2)
         return np.matmul(plan.kern, depth[:, :, None])[:, :, 0]
 
     def _gaps_general(self, rigid: list[BodyRef], plan: _Plan, k0: int, k1: int, j: int, P: np.ndarray,

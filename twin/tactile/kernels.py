@@ -85,7 +85,8 @@ def _sdf(geom: int, d: np.ndarray, x: float, y: float, z: float) -> float:
 
 @_jit
 def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.ndarray, kern: np.ndarray,
-                mu: np.ndarray, gidx: np.ndarray, seg_row: np.ndarray, body_rows: np.ndarray,
+                mu: np.ndarray, gidx: np.ndarray, cell: np.ndarray, cell_off: np.ndarray, seg_row: np.ndarray,
+                body_rows: np.ndarray,
                 act: np.ndarray, anc: np.ndarray, contact_range_m: float, min_normal_N: float,
                 shear_k_N_per_m: float, engine_shear: bool, redistribute: bool, out: np.ndarray,
                 fnk: np.ndarray) -> None:
@@ -93,7 +94,8 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
     ``_rigid_pack`` for the model; this is the same computation, segment by segment).
 
     ``a`` (K, 35) the per-segment rows of ``_RigidSample.a``; ``local4`` (K, 4, 4 W), ``kern``
-    (K, W, W) N/m, ``mu`` (K, W), ``gidx`` (K, W) (368 on padding) from the plan; ``geom`` (K,) and
+    (K, W, W) N/m, ``mu`` (K, W), ``gidx`` (K, W) (368 on padding), ``cell`` (K, W) m the cell widths
+    and ``cell_off`` (Q, 2) the cell points (in cell widths along sx, sy) from the plan; ``geom`` (K,) and
     ``dims`` (K, 3) the analytic shape of each segment's body in its field frame; ``seg_row`` (K,)
     the stick-state row of each segment, ``body_rows`` the rows of the loaded bodies; ``act``
     (B, 369) bool and ``anc`` (B, 3, 369) m the stick-slip state (updated in place); ``redistribute``:
@@ -107,9 +109,11 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
     inf = np.inf
     X = np.empty((5, 4 * W))
     M = np.empty((5, 4))
-    gs = np.empty(W)
-    srt = np.empty(W)
+    Q = cell_off.shape[0]
+    gs = np.empty(W * Q)
+    srt = np.empty(W * Q)
     depth = np.empty(W)
+    inv_ks = 1.0 / shear_k_N_per_m
     U = np.empty((3, W))
     prev = np.empty((K, W), np.bool_)  # spring engaged before this sample
     for k in range(K):
@@ -133,29 +137,44 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
         # gaps of the facing taxels, limited to contact_range_m beyond the closest one
         gmin = inf
         for w in range(W):
-            if X[3, 3 * W + w] > FACING_COS:
-                g = _sdf(geom[k], dims[k], X[0, w], X[1, w], X[2, w])
-            else:
-                g = inf
-            gs[w] = g
-            if g < gmin:
-                gmin = g
+            facing = X[3, 3 * W + w] > FACING_COS
+            c0, c1 = W + w, 2 * W + w
+            for q in range(Q):
+                if not facing:
+                    g = inf
+                elif Q == 1:
+                    g = _sdf(geom[k], dims[k], X[0, w], X[1, w], X[2, w])
+                else:  # the cell point P + c (ox sx + oy sy)
+                    cx, cy = cell[k, w] * cell_off[q, 0], cell[k, w] * cell_off[q, 1]
+                    g = _sdf(geom[k], dims[k], X[0, w] + X[0, c0] * inv_ks * cx + X[0, c1] * inv_ks * cy,
+                             X[1, w] + X[1, c0] * inv_ks * cx + X[1, c1] * inv_ks * cy,
+                             X[2, w] + X[2, c0] * inv_ks * cx + X[2, c1] * inv_ks * cy)
+                gs[w * Q + q] = g
+                if g < gmin:
+                    gmin = g
         lim = gmin + contact_range_m
-        for w in range(W):
-            if gs[w] > lim:
-                gs[w] = inf
-            srt[w] = gs[w]
+        for i in range(W * Q):
+            if gs[i] > lim:
+                gs[i] = inf
+            srt[i] = gs[i]
         srt.sort()
-        # Winkler: d0 = min over m of (Fn / k + sum of the m smallest gaps) / m
+        # Winkler: d0 = min over m of (Fn / k + sum of the m smallest gaps) / m (k / Q per cell point)
         csum = 0.0
         d0 = 1e300
-        for m in range(W):
+        fq = ak[34] * Q
+        for m in range(W * Q):
             csum += srt[m]
-            v = (csum + ak[34]) * (1.0 / (m + 1))
+            v = (csum + fq) * (1.0 / (m + 1))
             if v < d0:
                 d0 = v
         for w in range(W):
-            depth[w] = max(d0 - gs[w], 0.0)
+            if Q == 1:
+                depth[w] = max(d0 - gs[w], 0.0)
+            else:
+                s = 0.0
+                for q in range(Q):
+                    s += max(d0 - gs[w * Q + q], 0.0)
+                depth[w] = s / Q
         for w in range(W):
             s = 0.0
             for v in range(W):
@@ -398,7 +417,8 @@ def warm_up() -> float:
     a[0, [0, 4, 8, 18, 22, 26]] = 1.0
     act = np.zeros((1, 369), np.bool_)
     rigid_field(a, np.zeros((1, 4, 4 * W)), np.full(1, GEOM_BOX, np.int64), np.ones((1, 3)), np.zeros((1, W, W)),
-                np.zeros((1, W)), np.full((1, W), 368, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64),
+                np.zeros((1, W)), np.full((1, W), 368, np.int64), np.zeros((1, W)), np.zeros((9, 2)),
+                np.zeros(1, np.int64), np.zeros(1, np.int64),
                 act, np.zeros((1, 3, 369)), 4e-3, 1e-4, 2000.0, True, True, np.zeros((369, 3)), np.zeros((1, W)))
     z = np.zeros(3)
     transduce_sample(z, np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9), z, 0.01, z, z, np.ones(3),

@@ -80,9 +80,9 @@ class TransducerParams:
     spread_sigma_m: float = 4.0e-3  # neighbour kernel width (same module only)
     poisson_frac: float = 0.03  # shear (N) per N of neighbouring normal load
     poisson_sigma_m: float = 4.0e-3
-    rim_frac: float = 0.6  # negative normal reading around a load: N of -z on the ring per N of normal load
+    rim_frac: float = 0.9  # negative normal reading around a load: N of -z on the ring per N of normal load
     #                        (moved onto the loaded taxel: the summed reading is unchanged)
-    rim_sigma_m: float = 4.0e-3  # width of the ring kernel (same module only)
+    rim_sigma_m: float = 5.0e-3  # width of the ring kernel (same module only)
     hysteresis_frac: float = 0.0106  # of reading (spec: 1.06 % FS on z, sensitivity H)
     noise_std_x_LSB: float = 2.09  # temporal noise at rest (uSPa44 noise study)
     noise_std_y_LSB: float = 2.10
