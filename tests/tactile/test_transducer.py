@@ -61,7 +61,7 @@ def test_response_sign_and_scale(hand):
     f[idx, 2] = 0.5
     f[idx, 0] = 0.1
     c = tr.forward(f, 0.0).astype(float) - tr.baseline
-    assert (c[idx, 2] > 0.5 * 0.6 / 0.000729).all()  # pressing raises z
+    assert (c[idx, 2] > 0.5 * 0.6 * tr.nominal_sensitivity[idx, 2]).all()  # pressing raises z
     assert (c[idx, 0] > 0).all()
     est = tr.to_newtons(tr.forward(f, 0.0))
     assert est[idx, 2].sum() == pytest.approx(8.0, rel=0.05)
@@ -268,3 +268,21 @@ def test_samples_do_not_share_memory(hand):
     for (c, n), (c0, n0) in zip(outs, copies):
         np.testing.assert_array_equal(c, c0)
         np.testing.assert_array_equal(n, n0)
+
+
+def test_uspa44_rest_noise_in_newtons_matches_the_real_noise_reports(hand, real_dir):
+    """The 4x4 modules read their rest noise in newtons as the real uSPa44 noise reports do (the
+    server's force noise per cell; median over cells and recordings), within 30 %."""
+    import csv
+
+    real = {ax: [] for ax in "XYZ"}
+    for f in sorted((real_dir / "uskin_noise").glob("*.csv")):
+        for r in csv.DictReader(f.open()):
+            if r["Cell"] != "GLOBAL" and r["Type"] == "Force":
+                real[r["Axis"]].append(float(r["Std (Noise)"]))
+    tr = load_transducer(spec=hand, seed=3)
+    zero = np.zeros((368, 3))
+    newtons = np.array([tr.sample(zero, 0.05 * k)[1] for k in range(400)])
+    sd = newtons.std(axis=0)[hand.layout.module_type == "uSPa44"]  # (n, 3) N
+    for a, ax in enumerate("XYZ"):
+        assert np.median(sd[:, a]) == pytest.approx(np.median(real[ax]), rel=0.3), ax

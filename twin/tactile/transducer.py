@@ -74,6 +74,10 @@ class TransducerParams:
     sensitivity_x_LSB_per_N: float = 1.0 / 0.000628  # uSPa46 spec, sensitivity H
     sensitivity_y_LSB_per_N: float = 1.0 / 0.000628
     sensitivity_z_LSB_per_N: float = 1.0 / 0.000729
+    # per module type: [x, y, z] LSB/N in place of the three above for its taxels; uSPa44: newtons per
+    # count of the uSPa44 noise reports (force noise / raw noise, median over cells and 4 recordings)
+    module_sensitivity_LSB_per_N: dict[str, list[float]] = field(
+        default_factory=lambda: {"uSPa44": [577.0, 579.3, 893.7]})
     sensitivity_spread_frac: float = 0.05  # per-taxel sensitivity scatter (std, fraction)
     cross_axis_std: float = 0.02  # std of the off-diagonal cross-axis coupling terms
     spread_frac: float = 0.05  # fraction of a taxel's reading coming from its neighbours
@@ -106,6 +110,9 @@ class TransducerParams:
                 raise ValueError(f"field '{k}' must be >= 0")
         if self.spread_frac > 1:
             raise ValueError("field 'spread_frac' must be <= 1")
+        for kind, v in self.module_sensitivity_LSB_per_N.items():
+            if len(v) != 3 or not all(np.isfinite(x) and x > 0 for x in v):
+                raise ValueError(f"field 'module_sensitivity_LSB_per_N.{kind}' must be 3 numbers > 0 (x, y, z LSB/N)")
         if self.rim_frac > 1:
             raise ValueError("field 'rim_frac' must be <= 1")
 
@@ -240,6 +247,12 @@ class Transducer:
         unit = np.random.default_rng(params.unit_seed)
         nom = np.tile([params.sensitivity_x_LSB_per_N, params.sensitivity_y_LSB_per_N,
                        params.sensitivity_z_LSB_per_N], (N_TAXELS, 1))
+        kinds = np.asarray(lay.module_type).astype(str)
+        for kind, v in params.module_sensitivity_LSB_per_N.items():
+            if kind not in set(kinds):
+                raise ValueError(f"module_sensitivity_LSB_per_N: no module of type {kind!r} on this hand "
+                                 f"(types: {', '.join(sorted(set(kinds)))})")
+            nom[kinds == kind] = np.asarray(v, float)
         sens = nom * np.clip(1.0 + params.sensitivity_spread_frac * unit.standard_normal((N_TAXELS, 3)), 0.5, 1.5)
         coup = np.eye(3)[None] + params.cross_axis_std * unit.standard_normal((N_TAXELS, 3, 3)) * (1 - np.eye(3))
         same = lay.module_id[:, None] == lay.module_id[None, :]
