@@ -153,16 +153,19 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
                 if g < gmin:
                     gmin = g
         lim = gmin + contact_range_m
+        nf = 0  # the finite gaps (the others never bound d0)
         for i in range(W * Q):
             if gs[i] > lim:
                 gs[i] = inf
-            srt[i] = gs[i]
-        srt.sort()
+            else:
+                srt[nf] = gs[i]
+                nf += 1
+        srt[:nf].sort()
         # Winkler: d0 = min over m of (Fn / k + sum of the m smallest gaps) / m (k / Q per cell point)
         csum = 0.0
         d0 = 1e300
         fq = ak[34] * Q
-        for m in range(W * Q):
+        for m in range(nf):
             csum += srt[m]
             v = (csum + fq) * (1.0 / (m + 1))
             if v < d0:
