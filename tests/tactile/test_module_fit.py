@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -12,6 +11,7 @@ import pytest
 
 from twin.tactile.module_fit import (
     ModuleRecording,
+    base_sensitivity,
     contact_forces,
     fit_modules,
     module_geometry,
@@ -24,8 +24,15 @@ from twin.tactile.module_fit import (
 from twin.tactile.transducer import CalibrationError, Transducer, TransducerParams, load_transducer
 from twin.tactile.xela import serialize_frame
 
-SENS = np.array([TransducerParams().sensitivity_x_LSB_per_N, TransducerParams().sensitivity_y_LSB_per_N,
-                 TransducerParams().sensitivity_z_LSB_per_N])
+SENS = np.array([1592.36, 1592.36, 1371.74])  # LSB/N of the synthetic module (the spec sheet's)
+
+
+def _base() -> TransducerParams:
+    """Base parameters (the fit's start) whose module-10 sensitivity is SENS (no per-module-type entry)."""
+    p = replace(TransducerParams(), sensitivity_x_LSB_per_N=SENS[0], sensitivity_y_LSB_per_N=SENS[1],
+                sensitivity_z_LSB_per_N=SENS[2], spread_frac=0.05, spread_sigma_m=4e-3, poisson_frac=0.03,
+                poisson_sigma_m=4e-3, rim_frac=0.6, rim_sigma_m=4e-3)
+    return replace(p, module_sensitivity_LSB_per_N={}) if hasattr(p, "module_sensitivity_LSB_per_N") else p
 # the hidden global parameters of the synthetic module (widths in mm)
 TRUTH = {"spread_frac": 0.25, "spread_sigma_m": 4.0, "poisson_frac": 0.15, "poisson_sigma_m": 4.0,
          "rim_frac": 0.45, "rim_sigma_m": 5.0}
@@ -58,7 +65,9 @@ def test_module_map_is_the_transducer_block(hand, geo):
     p = replace(TransducerParams(), sensitivity_spread_frac=0.0, cross_axis_std=0.0, spread_frac=0.3,
                 spread_sigma_m=5e-3, poisson_frac=0.2, poisson_sigma_m=3e-3, rim_frac=0.5, rim_sigma_m=6e-3)
     t = Transducer.from_params(p, spec=hand, baseline=np.zeros((368, 3)))
-    mine = module_map(geo.xy_mm, 0.3, 5.0, 0.2, 3.0, 0.5, 6.0, SENS)
+    sens = base_sensitivity(p, geo)  # the module type's own entry where the parameters have one
+    np.testing.assert_allclose(t.nominal_sensitivity[geo.server_index], np.tile(sens, (16, 1)))
+    mine = module_map(geo.xy_mm, 0.3, 5.0, 0.2, 3.0, 0.5, 6.0, sens)
     np.testing.assert_allclose(mine, t.module_block(geo.server_index), rtol=1e-9, atol=1e-9)
     assert geo.pitch_mm == pytest.approx(4.67, abs=0.01)
     with pytest.raises(ValueError):
@@ -71,7 +80,7 @@ def test_synthetic_recovery_of_hidden_parameters(geo):
     15 %, rim_sigma_m within 25 %, spread_frac within 0.15 (it trades against the patch radius), the
     held-out R^2 above 0.99 on every axis."""
     recs = _synthetic(geo)
-    fit = fit_modules(recs, ["syn3"], TransducerParams(), geometry=geo, stride=1)
+    fit = fit_modules(recs, ["syn3"], _base(), geometry=geo, stride=1, max_nfev=25, starts=())
     p = fit.params
     assert p["poisson_frac"] == pytest.approx(TRUTH["poisson_frac"], rel=0.25)
     assert p["rim_frac"] == pytest.approx(TRUTH["rim_frac"], rel=0.25)
@@ -79,18 +88,26 @@ def test_synthetic_recovery_of_hidden_parameters(geo):
     assert p["rim_sigma_m"] * 1e3 == pytest.approx(TRUTH["rim_sigma_m"], rel=0.25)
     assert abs(p["spread_frac"] - TRUTH["spread_frac"]) < 0.15
     assert min(m["r2"] for m in fit.metrics_test.values()) > 0.99
-    assert not fit.gains_fitted and "sensitivity_z_LSB_per_N" not in p
+    assert not fit.gains_fitted and not any("sensitivity" in k for k in p)
     assert fit.n_rest == {f"syn{k}": 10 for k in range(4)}  # 15 rest frames less the 5-frame margin
     np.testing.assert_array_equal(fit.baselines["syn0"], np.round(np.median(recs[0].counts[:10], axis=0), 4))
 
 
 def test_force_labels_make_the_gains_identifiable(geo):
     """With force labels the per-axis sensitivity is fitted: a unit 30 % more sensitive than the base."""
-    recs = _synthetic(geo, n_rec=2, n_frames=40, gain=1.3, labels=True, seed=1)
-    fit = fit_modules(recs, ["syn1"], TransducerParams(), geometry=geo, stride=1, max_nfev=10)
+    recs = _synthetic(geo, n_rec=2, n_frames=30, gain=1.3, labels=True, seed=1)
+    fit = fit_modules(recs, ["syn1"], _base(), geometry=geo, stride=1, max_nfev=8, starts=())
     assert fit.gains_fitted
-    got = np.array([fit.params[f"sensitivity_{a}_LSB_per_N"] for a in "xyz"])
+    per_type = fit.params.get("module_sensitivity_LSB_per_N", {})
+    got = np.array(per_type[geo.module_type] if geo.module_type in per_type
+                   else [fit.params[f"sensitivity_{a}_LSB_per_N"] for a in "xyz"])
     np.testing.assert_allclose(got, 1.3 * SENS, rtol=0.1)
+
+
+def test_taxel_order_is_checked(geo):
+    recs = _synthetic(geo, n_rec=2, n_frames=20)
+    with pytest.raises(CalibrationError, match="permutation of 0..15"):
+        fit_modules(recs, ["syn1"], TransducerParams(), geometry=geo, taxel_order=[0] * 16)
 
 
 def test_readers_npz_csv_jsonl(tmp_path, geo):
@@ -172,7 +189,7 @@ def test_real_module_logs_fit_and_report(real_dir):
     recs = [read_module_recording(p) for p in sorted(logs.glob("*.npz"))]
     assert len(recs) == 12
     test = split_names([r.name for r in recs])
-    fit = fit_modules(recs, test, TransducerParams(), cap=30, max_nfev=8)
+    fit = fit_modules(recs, test, _base(), cap=30, max_nfev=8, starts=())
     for ax, floor in REAL_FLOOR.items():
         assert fit.metrics_test[ax]["r2"] > floor, (ax, fit.metrics_test)
     # baselines exact: the median of each recording's rest frames
@@ -186,11 +203,12 @@ def test_real_module_logs_fit_and_report(real_dir):
 
 def test_cli_end_to_end_writes_loadable_toml_and_report(tmp_path, real_dir, hand):
     logs = real_dir / "uskin_module_logs"
-    for n in ("box7_trial04", "box9_trial16", "box11_trial20"):
-        shutil.copy(logs / f"{n}.npz", tmp_path / f"{n}.npz")
+    for n in ("box7_trial04", "box9_trial16", "box11_trial20"):  # their first 150 frames
+        np.savez(tmp_path / f"{n}.npz", counts=np.load(logs / f"{n}.npz")["counts"][:150])
     out = tmp_path / "cal"
     res = subprocess.run([sys.executable, "-m", "twin", "calibrate", "--name", "mod3", "--modules",
-                          *map(str, sorted(tmp_path.glob("*.npz"))), "--test", "box9*", "--out", str(out)],
+                          *map(str, sorted(tmp_path.glob("*.npz"))), "--test", "box9*", "--frames", "20",
+                          "--max-evaluations", "3", "--out", str(out)],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert "held out box9_trial16" in res.stdout

@@ -166,12 +166,14 @@ class CalibrationReport:
 def calibrate(name: str, rest: list[str | os.PathLike] | None, out_dir: str | os.PathLike,
               loaded: list[str | os.PathLike] | None = None,
               base: str | os.PathLike | None = None, modules: list[str | os.PathLike] | None = None,
-              test: list[str] | None = None, holdout: int | None = None) -> CalibrationReport:
+              test: list[str] | None = None, holdout: int | None = None,
+              taxel_order: list[int] | None = None, fit_options: dict | None = None) -> CalibrationReport:
     """Fit a transducer from real recordings; writes ``<out>/<name>.toml`` and its CSV files (atomic).
 
     ``modules``: 4x4 module recordings (see :mod:`twin.tactile.module_fit`); the module model's global
     parameters are fitted on them (held out: ``test`` name globs, else ``holdout`` of them) and a
-    report ``<name>.report.{json,md,png}`` is written. Without ``rest`` the base baseline is kept."""
+    report ``<name>.report.{json,md,png}`` is written. Without ``rest`` the base baseline is kept.
+    ``fit_options``: keyword arguments of :func:`twin.tactile.module_fit.fit_modules` (``cap``, ``max_nfev``)."""
     from twin.assets import asset_dir
 
     if not name or any(c in name for c in "/\\ "):
@@ -183,7 +185,7 @@ def calibrate(name: str, rest: list[str | os.PathLike] | None, out_dir: str | os
         from twin.tactile.module_report import calibrate_modules
 
         return calibrate_modules(name, out, base_path, params, modules, rest=rest, loaded=loaded, test=test,
-                                 holdout=holdout)
+                                 holdout=holdout, taxel_order=taxel_order, **(fit_options or {}))
     if not rest:
         raise CalibrationError("nothing to fit: give rest recordings and/or module recordings")
     rec = load_recording(rest)

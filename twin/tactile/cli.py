@@ -24,6 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     split.add_argument("--test", nargs="+", default=None, metavar="GLOB",
                        help="held-out module recordings: name globs (default: a third, evenly spaced by name)")
     split.add_argument("--holdout", type=int, default=None, metavar="N", help="hold out N module recordings")
+    p.add_argument("--taxel-order", nargs=16, type=int, default=None, metavar="CELL",
+                   help="row-major grid cell (0-15) of each recorded module taxel (default: recorded row-major)")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="module fit: at most N frames per recording (default 60; every 3rd frame)")
+    p.add_argument("--max-evaluations", type=int, default=None, metavar="N",
+                   help="module fit: at most N evaluations per starting point (default 15)")
     p.add_argument("--out", type=Path, default=Path("calibration"), help="output directory")
     p.add_argument("--base", default=None,
                    help="transducer TOML to start from: a path or a shipped name (default: uskin_default)")
@@ -43,6 +49,9 @@ def _check_args(args: argparse.Namespace) -> None:
         for p in paths:
             if not Path(p).exists() and not glob.glob(str(p)):
                 raise UsageError(flag, f"{p}: no such file, folder or glob match")
+    for flag, v in (("--frames", args.frames), ("--max-evaluations", args.max_evaluations)):
+        if v is not None and v < 1:
+            raise UsageError(flag, f"expected a positive number, got {v}")
     if args.base is not None:
         try:
             args.base = find_config("calibration", args.base)
@@ -57,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     try:
         rep = calibrate(args.name, args.rest, args.out, loaded=args.loaded, base=args.base, modules=args.modules,
-                        test=args.test, holdout=args.holdout)
+                        test=args.test, holdout=args.holdout, taxel_order=args.taxel_order,
+                        fit_options={k: v for k, v in (("cap", args.frames), ("max_nfev", args.max_evaluations))
+                                     if v is not None})
     except (CalibrationError, FileNotFoundError) as exc:
         print(f"twin calibrate: {exc}", file=sys.stderr)
         return 2

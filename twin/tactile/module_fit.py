@@ -47,6 +47,8 @@ MAX_FRAMES_PER_RECORDING = 60  # ... and at most this many per recording (a long
 # global parameters fitted (mm for the widths inside the fit), their bounds
 GLOBAL_FIELDS = ("spread_frac", "spread_sigma_m", "poisson_frac", "poisson_sigma_m", "rim_frac", "rim_sigma_m")
 _GLOBAL_BOUNDS = ((0.0, 0.9), (1.0, 12.0), (0.0, 1.5), (1.0, 12.0), (0.0, 0.99), (1.0, 12.0))
+# further starting points of the shape parameters (the fit has local optima: spread and rim trade)
+EXTRA_STARTS = ((0.05, 4.0, 0.03, 4.0, 0.6, 4.0), (0.3, 6.0, 0.2, 3.0, 0.3, 6.0))
 _GAIN_BOUNDS = (0.05, 20.0)  # relative to the base sensitivity, where labels exist
 # per-frame state: cx, cy (mm), Fn (N), Tx, Ty (N), a (mm)
 _STATE_LO = np.array([-15.0, -15.0, 0.0, -200.0, -200.0, 0.8])
@@ -57,11 +59,12 @@ _STATE_HI = np.array([15.0, 15.0, 400.0, 200.0, 200.0, 30.0])
 @dataclass(frozen=True)
 class ModuleGeometry:
     """A 4x4 module in its own plane: ``xy_mm`` (16, 2) taxel centres (row-major, module centred),
-    ``server_index`` (16,) the hand taxels they are (same order), ``pitch_mm``."""
+    ``server_index`` (16,) the hand taxels they are (same order), ``pitch_mm``, ``module_type``."""
 
     xy_mm: np.ndarray
     server_index: np.ndarray
     pitch_mm: float
+    module_type: str = "uSPa44"
 
 
 def module_geometry(spec=None, module: str = MODULE_ID) -> ModuleGeometry:
@@ -79,7 +82,16 @@ def module_geometry(spec=None, module: str = MODULE_ID) -> ModuleGeometry:
     xy = np.stack([(p * lay.shear_x[idx]).sum(1), (p * lay.shear_y[idx]).sum(1)], axis=1) * 1e3
     d = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
     pitch = float(np.median(np.where(d > 1e-6, d, np.inf).min(axis=1)))
-    return ModuleGeometry(xy, idx, pitch)
+    return ModuleGeometry(xy, idx, pitch, str(np.asarray(lay.module_type)[idx[0]]))
+
+
+def base_sensitivity(params: TransducerParams, geo: ModuleGeometry) -> np.ndarray:
+    """The (3,) LSB/N the transducer gives this module's taxels: its module type's entry of
+    ``module_sensitivity_LSB_per_N`` where the parameters have one, else the per-axis fields."""
+    per_type = getattr(params, "module_sensitivity_LSB_per_N", None) or {}
+    if geo.module_type in per_type:
+        return np.asarray(per_type[geo.module_type], float)
+    return np.array([params.sensitivity_x_LSB_per_N, params.sensitivity_y_LSB_per_N, params.sensitivity_z_LSB_per_N])
 
 
 def module_map(xy_mm: np.ndarray, spread_frac: float, spread_sigma_mm: float, poisson_frac: float,
@@ -319,6 +331,7 @@ class ModuleFitResult:
     n_frames_test: int
     seconds: float
     n_evaluations: int = 0
+    taxel_order: list[int] | None = None  # grid cell of each recorded taxel (None: row-major)
     traces: dict = field(default_factory=dict)  # a held-out recording's real vs fitted counts, for the plot
 
     def report(self) -> dict:
@@ -463,14 +476,26 @@ class _Model:
 def fit_modules(recordings: list[ModuleRecording], test: list[str], base: TransducerParams,
                 geometry: ModuleGeometry | None = None, stride: int = FRAME_STRIDE,
                 cap: int = MAX_FRAMES_PER_RECORDING, max_nfev: int = 15,
-                rest_threshold_lsb: float = REST_THRESHOLD_LSB) -> ModuleFitResult:
-    """Fit the global module parameters on the recordings not named in ``test``; report on ``test``."""
+                rest_threshold_lsb: float = REST_THRESHOLD_LSB,
+                taxel_order: list[int] | None = None, starts=EXTRA_STARTS) -> ModuleFitResult:
+    """Fit the global module parameters on the recordings not named in ``test``; report on ``test``.
+
+    ``taxel_order``: the row-major grid cell (0..15) of each recorded taxel (default: the recorded
+    order is row-major); the reported baselines and traces are in grid order then. The fit starts from
+    the base parameters and from each of ``starts`` (shape parameters, widths in mm) and keeps the best."""
     import time
 
     from scipy.optimize import least_squares
 
     t0 = time.perf_counter()
     geo = geometry or module_geometry()
+    if taxel_order is not None:
+        order = np.asarray(taxel_order, int)
+        if sorted(order.tolist()) != list(range(N_MOD)):
+            raise CalibrationError(f"taxel order {order.tolist()}: must be a permutation of 0..15")
+        inv = np.argsort(order)  # grid cell -> recorded taxel
+        recordings = [replace(r, counts=r.counts[:, inv], force_N=None if r.force_N is None else r.force_N[:, inv])
+                      for r in recordings]
     names = [r.name for r in recordings]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
@@ -490,7 +515,7 @@ def fit_modules(recordings: list[ModuleRecording], test: list[str], base: Transd
         baselines[r.name] = np.median(r.counts[:n], axis=0)
         noise[r.name] = rest_noise(r.counts[:n])
     fit_gains = any(r.force_N is not None for r in tr)
-    base_sens = np.array([base.sensitivity_x_LSB_per_N, base.sensitivity_y_LSB_per_N, base.sensitivity_z_LSB_per_N])
+    base_sens = base_sensitivity(base, geo)
     ftr = _stack(tr, [baselines[r.name] for r in tr], stride, cap, fit_gains)
     fte = _stack(te, [baselines[r.name] for r in te], stride, cap, False)
     axis_w = 1.0 / np.maximum(ftr.delta.reshape(-1, N_MOD, 3).std(axis=(0, 1)), 1.0)
@@ -499,10 +524,15 @@ def fit_modules(recordings: list[ModuleRecording], test: list[str], base: Transd
                        base.rim_frac, base.rim_sigma_m * 1e3] + ([1.0, 1.0, 1.0] if fit_gains else []))
     lo = np.array([b[0] for b in _GLOBAL_BOUNDS] + [_GAIN_BOUNDS[0]] * (3 if fit_gains else 0))
     hi = np.array([b[1] for b in _GLOBAL_BOUNDS] + [_GAIN_BOUNDS[1]] * (3 if fit_gains else 0))
-    theta0 = np.clip(theta0, lo + 1e-3, hi - 1e-3)
-    sol = least_squares(lambda th: model.solve(th, ftr)[1].ravel(), theta0, bounds=(lo, hi), method="trf",
-                        diff_step=1e-3, x_scale=np.maximum(np.abs(theta0), 0.1), max_nfev=max_nfev,
-                        xtol=1e-4, ftol=1e-5)
+    sol, nfev = None, 0
+    for start in [theta0] + [np.concatenate([s, theta0[6:]]) for s in starts]:  # keep the best training cost
+        start = np.clip(start, lo + 1e-3, hi - 1e-3)
+        cand = least_squares(lambda th: model.solve(th, ftr)[1].ravel(), start, bounds=(lo, hi), method="trf",
+                             diff_step=1e-3, x_scale=np.maximum(np.abs(start), 0.1), max_nfev=max_nfev,
+                             xtol=1e-4, ftol=1e-5)
+        nfev += cand.nfev
+        if sol is None or cand.cost < sol.cost:
+            sol = cand
     theta = sol.x
     sens = model.sens(theta)
     s_tr, _ = model.solve(theta, ftr)
@@ -512,7 +542,11 @@ def fit_modules(recordings: list[ModuleRecording], test: list[str], base: Transd
               "poisson_frac": float(theta[2]), "poisson_sigma_m": float(theta[3] * 1e-3),
               "rim_frac": float(theta[4]), "rim_sigma_m": float(theta[5] * 1e-3)}
     if fit_gains:
-        params.update({f"sensitivity_{ax}_LSB_per_N": float(v) for ax, v in zip(AXES, sens)})
+        per_type = getattr(base, "module_sensitivity_LSB_per_N", None)
+        if per_type is not None and geo.module_type in per_type:  # the module type's own entry
+            params["module_sensitivity_LSB_per_N"] = {**per_type, geo.module_type: [float(v) for v in sens]}
+        else:
+            params.update({f"sensitivity_{ax}_LSB_per_N": float(v) for ax, v in zip(AXES, sens)})
     nf = np.median([noise[r.name] for r in tr], axis=0)
     nm = np.median([noise[r.name] for r in te], axis=0)
     # traces of the held-out recording with the largest signal, for the plot
@@ -525,7 +559,7 @@ def fit_modules(recordings: list[ModuleRecording], test: list[str], base: Transd
         noise_fitted_LSB=[float(v) for v in nf], noise_measured_test_LSB=[float(v) for v in nm],
         metrics_train=_axis_metrics(ftr.delta, model.predict(theta, s_tr)), metrics_test=_axis_metrics(fte.delta, pred_te),
         n_frames_train=len(ftr.delta), n_frames_test=len(fte.delta), seconds=time.perf_counter() - t0, traces=traces,
-        n_evaluations=int(sol.nfev))
+        n_evaluations=int(nfev), taxel_order=None if taxel_order is None else [int(v) for v in taxel_order])
 
 
 def split_names(names: list[str], test_globs: list[str] | None = None, holdout: int | None = None) -> list[str]:

@@ -21,6 +21,7 @@ from twin.tactile.module_fit import (
     GLOBAL_FIELDS,
     ModuleFitResult,
     apply_fit,
+    base_sensitivity,
     expand_sources,
     fit_modules,
     module_geometry,
@@ -80,6 +81,8 @@ def _markdown(name: str, fit: ModuleFitResult, params: TransducerParams, base_na
              "| parameter | fitted |", "|---|---|"]
     for k in GLOBAL_FIELDS + tuple(k for k in fit.params if k.startswith("sensitivity_")):
         lines.append(f"| {k} | {fit.params[k]:.4g} |")
+    for kind, v in fit.params.get("module_sensitivity_LSB_per_N", {}).items():
+        lines.append(f"| module_sensitivity_LSB_per_N.{kind} | {', '.join(f'{x:.4g}' for x in v)} |")
     lines += ["", "| axis | held-out R² | held-out RMSE (counts) | training R² | signal RMS (counts) |",
               "|---|---|---|---|---|"]
     for ax in AXES:
@@ -91,8 +94,7 @@ def _markdown(name: str, fit: ModuleFitResult, params: TransducerParams, base_na
               "Baselines: per recording, the median of its rest frames "
               f"({min(fit.n_rest.values())}-{max(fit.n_rest.values())} frames).",
               f"Gains: {'fitted to the force labels' if fit.gains_fitted else 'not identifiable without force labels; kept'}"
-              f" (x/y/z {params.sensitivity_x_LSB_per_N:.1f} / {params.sensitivity_y_LSB_per_N:.1f} / "
-              f"{params.sensitivity_z_LSB_per_N:.1f} LSB/N).", ""]
+              f" (x/y/z {' / '.join(f'{v:.1f}' for v in base_sensitivity(params, module_geometry()))} LSB/N).", ""]
     return "\n".join(lines)
 
 
@@ -122,10 +124,10 @@ def calibrate_modules(name: str, out: Path, base_path: Path, params: TransducerP
     header = (f"# Transducer fitted by `twin calibrate --modules` to {len(recs)} module recordings "
               f"({', '.join(fit.params)} and the rest noise); other fields from {base_path.name}.\n")
     b = np.asarray(baseline, float)
+    sens = [float(v) for v in base_sensitivity(params, geo)] if fit.gains_fitted else None
     rep = CalibrationReport(name, toml_path, len(rec.counts) if rec is not None else 0, 0,
                             [float(v) for v in b.mean(0)], [float(v) for v in b.std(0)], fit.noise_fitted_LSB,
-                            [v for k, v in fit.params.items() if k.startswith("sensitivity_")] or None, 0,
-                            modules=fit.report())
+                            sens, 0, modules=fit.report())
     png = _plot_png(fit)
     md = _markdown(name, fit, params, base_path.name)
     writes = [(out / params.baseline_file, lambda p: save_baseline(baseline, p, comment=note)),
