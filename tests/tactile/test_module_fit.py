@@ -134,6 +134,12 @@ def test_readers_npz_csv_jsonl(tmp_path, geo):
     (tmp_path / "hand.jsonl").write_text("\n".join(serialize_frame(c, message=k) for k, c in enumerate(hand_counts)))
     r = read_module_recording(tmp_path / "hand.jsonl", geo)
     np.testing.assert_array_equal(r.counts, hand_counts[:, geo.server_index])
+    assert r.force_N is None
+    hand_f = rng.normal(0, 0.5, (5, 368, 3))
+    (tmp_path / "cal.jsonl").write_text("\n".join(serialize_frame(c, message=k, forces_N=f)
+                                                  for k, (c, f) in enumerate(zip(hand_counts, hand_f))))
+    r = read_module_recording(tmp_path / "cal.jsonl", geo)
+    np.testing.assert_allclose(r.force_N, hand_f[:, geo.server_index], atol=1e-3)
 
 
 @pytest.mark.parametrize("name, content, match", [
@@ -232,3 +238,17 @@ def test_cli_end_to_end_writes_loadable_toml_and_report(tmp_path, real_dir, hand
     assert res.stderr.strip().count("\n") == 0
     assert res.stderr.startswith(f"twin calibrate: {tmp_path / 'bad.npz'}: field 'counts'")
     assert not out2.exists()
+
+
+def test_failed_write_leaves_no_partial_outputs(tmp_path, geo):
+    """If the last output cannot be written, the files this run wrote before it are removed."""
+    from twin.tactile.calibrate import calibrate
+
+    for r in _synthetic(geo, n_rec=2, n_frames=25):
+        np.savez(tmp_path / f"{r.name}.npz", counts=r.counts)
+    out = tmp_path / "cal"
+    (out / "m.report.png").mkdir(parents=True)  # a folder where the plot goes: its write fails
+    with pytest.raises(OSError):
+        calibrate("m", None, out, modules=[tmp_path / "syn0.npz", tmp_path / "syn1.npz"],
+                  fit_options={"cap": 10, "max_nfev": 2, "starts": ()})
+    assert sorted(p.name for p in out.iterdir()) == ["m.report.png"]
