@@ -183,6 +183,8 @@ def test_split_by_name_is_fixed():
         split_names(names, ["nope*"])
     with pytest.raises(CalibrationError, match="--holdout 12"):
         split_names(names, holdout=12)
+    with pytest.raises(CalibrationError, match="need at least 2"):
+        split_names(names[:1])
 
 
 # held-out floors measured on the 12 real recordings with this subsample (8 train / 4 held out, see

@@ -566,6 +566,8 @@ def split_names(names: list[str], test_globs: list[str] | None = None, holdout: 
     """Held-out recording names: those matching ``test_globs`` (fnmatch on the name), else ``holdout``
     of them evenly spaced in sorted name order (default a third, at least one)."""
     names = sorted(names)
+    if len(names) < 2:
+        raise CalibrationError(f"module recordings {names}: need at least 2 (one to train on, one held out)")
     if test_globs:
         out = [n for n in names if any(fnmatch.fnmatch(n, g) or fnmatch.fnmatch(n + ".npz", g) for g in test_globs)]
         if not out:

@@ -102,7 +102,7 @@ def calibrate_modules(name: str, out: Path, base_path: Path, params: TransducerP
                       modules: list, rest: list | None = None, loaded: list | None = None,
                       test: list[str] | None = None, holdout: int | None = None, **fit_kw):
     """The module branch of :func:`twin.tactile.calibrate.calibrate` (same report type)."""
-    from twin.tactile.calibrate import CalibrationReport, load_recording, save_baseline
+    from twin.tactile.calibrate import MIN_NOISE_FRAMES, CalibrationReport, load_recording, save_baseline
 
     if loaded:
         raise CalibrationError("--loaded (hand frames with forces) and --modules are separate fits: run them apart")
@@ -119,6 +119,9 @@ def calibrate_modules(name: str, out: Path, base_path: Path, params: TransducerP
         baseline = load_baseline(bp if bp.is_absolute() else base_path.parent / bp)
         note = f"rest baseline of {base_path.name} ({params.baseline_file}), kept by twin calibrate"
     params = apply_fit(replace(params, name=name, baseline_file=f"{name}_baseline.csv"), fit)
+    if rec is not None and len(rec.counts) >= MIN_NOISE_FRAMES:  # the hand's own rest noise wins over the module's
+        sd = np.median(rec.counts.astype(float).std(axis=0), axis=0)
+        params = replace(params, noise_std_x_LSB=float(sd[0]), noise_std_y_LSB=float(sd[1]), noise_std_z_LSB=float(sd[2]))
     params.validate()
     toml_path = out / f"{name}.toml"
     header = (f"# Transducer fitted by `twin calibrate --modules` to {len(recs)} module recordings "
@@ -126,7 +129,8 @@ def calibrate_modules(name: str, out: Path, base_path: Path, params: TransducerP
     b = np.asarray(baseline, float)
     sens = [float(v) for v in base_sensitivity(params, geo)] if fit.gains_fitted else None
     rep = CalibrationReport(name, toml_path, len(rec.counts) if rec is not None else 0, 0,
-                            [float(v) for v in b.mean(0)], [float(v) for v in b.std(0)], fit.noise_fitted_LSB,
+                            [float(v) for v in b.mean(0)], [float(v) for v in b.std(0)],
+                            [params.noise_std_x_LSB, params.noise_std_y_LSB, params.noise_std_z_LSB],
                             sens, 0, modules=fit.report())
     png = _plot_png(fit)
     md = _markdown(name, fit, params, base_path.name)
