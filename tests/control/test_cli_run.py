@@ -1,7 +1,7 @@
 """`twin run` end to end from the command line: sim -> trial file (+ video), then replay of it."""
 from __future__ import annotations
 
-from twin.data.trial import read_trial
+from twin.core.trial import read_trial
 from twin.render import probe_video
 
 

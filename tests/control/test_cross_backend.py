@@ -11,7 +11,7 @@ from twin.backends import make_backend
 from twin.backends.emulators import AllegroEmulator, XelaServerEmulator
 from twin.backends.real import CanConfig, RealConfig, XelaConfig
 from twin.control.loop import run_episode
-from twin.data.trial import read_trial, write_trial
+from twin.core.trial import read_trial, write_trial
 
 
 class TouchReflex:

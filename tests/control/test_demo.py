@@ -295,7 +295,7 @@ def test_search_variants_are_reproducible_and_leave_the_first_try_as_given():
 def test_a_search_reruns_a_failed_scene_and_the_trial_file_lists_the_attempts(tmp_path):
     from twin.control.tasks import demo_variant, run_trial_task
     from twin.data.collect import TrialTask
-    from twin.data.trial import read_meta
+    from twin.core.trial import read_meta
 
     task = TrialTask(object="corrugated_box", orientation_deg=90.0, seed=3, options={"attempts": 2, "ticks": 8})
     run_trial_task(task, tmp_path / task.filename())  # 8 ticks: no grasp, both attempts fail

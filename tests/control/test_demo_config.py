@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from twin.config import load_config
 from twin.control.demo import DemoConfig
-from twin.data.trial import read_trial
+from twin.core.trial import read_trial
 
 
 def _touched_tick(trial) -> int:

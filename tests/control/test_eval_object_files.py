@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from twin.data.trial import read_trial
+from twin.core.trial import read_trial
 from twin.render.scene import load_object_visual
 
 SHIPPED = Path(__file__).resolve().parents[2] / "objects" / "stuffed_apple.toml"

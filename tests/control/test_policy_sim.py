@@ -9,7 +9,7 @@ import pytest
 
 from twin.config import dumps_toml
 from twin.control.tasks import run_sim_trial
-from twin.data.trial import read_trial, write_trial
+from twin.core.trial import read_trial, write_trial
 
 
 @pytest.mark.slow

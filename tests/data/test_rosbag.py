@@ -15,7 +15,7 @@ from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from twin.data.rosbag import (RosbagImportConfig, RosbagImportError, convert_rosbag,  # noqa: E402
                               import_rosbags, register_xela_types)
-from twin.data.trial import read_trial  # noqa: E402
+from twin.core.trial import read_trial  # noqa: E402
 from twin.tactile.xela import parse_frame  # noqa: E402
 
 JS = "sensor_msgs/msg/JointState"

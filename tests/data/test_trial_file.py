@@ -11,7 +11,7 @@ import pytest
 
 from twin.data import TrialError, read_info, read_meta, read_trial, write_trial
 from twin.data.synthetic import synthetic_trial
-from twin.data.trial import SCHEMA, SCHEMA_VERSION, USERBLOCK
+from twin.core.trial import SCHEMA, SCHEMA_VERSION, USERBLOCK
 
 
 @pytest.fixture()
@@ -36,7 +36,7 @@ def test_write_leaves_no_temporary_and_never_a_partial_final(tmp_path: Path, mon
     write_trial(synthetic_trial(10, seed=1), p)
     before = p.read_bytes()
     # a crash in the middle of writing: the final name keeps the previous, complete file
-    import twin.data.trial as trial_mod
+    import twin.core.trial as trial_mod
 
     def boom(_path):
         raise KeyboardInterrupt("simulated crash before rename")
@@ -237,7 +237,7 @@ def test_files_without_the_attribute_checksum_still_load(written: Path, tmp_path
     with h5py.File(old, "r+") as f:
         del f.attrs["attrs_crc32"]
         del f["sim/contacts"].attrs["attrs_crc32"]
-    from twin.data.trial import SEAL_MAGIC
+    from twin.core.trial import SEAL_MAGIC
     import zlib
 
     raw = bytearray(old.read_bytes())

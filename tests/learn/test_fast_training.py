@@ -148,7 +148,7 @@ def test_old_format_checkpoint_loads_and_round_trips(tmp_path):
 
 def test_closed_loop_unroll_equals_policy_at_run_time(trained_run, trial_dirs, hand):
     """Training-time mixing is the policy's run-time mixing (same predictions tick by tick)."""
-    from twin.data.trial import read_trial
+    from twin.core.trial import read_trial
     from twin.learn.checkpoint import load_trained
     from twin.learn.data import collate, sequence_from_trial
     from twin.backends.replay import ReplayBackend

@@ -55,7 +55,7 @@ def test_load_mixed_endpoints_and_domain_tags(trial_dirs, hand):
 
 
 def test_collate_pads_without_repeating(trial_dirs, hand):
-    from twin.data.trial import read_trial
+    from twin.core.trial import read_trial
     from twin.learn.data import sequence_from_trial
     from twin.learn.train import fit_normalizer
 
@@ -70,7 +70,7 @@ def test_collate_pads_without_repeating(trial_dirs, hand):
 
 
 def test_failed_demonstrations_are_left_out_of_training_unless_kept(tmp_path, hand):
-    from twin.data.trial import write_trial
+    from twin.core.trial import write_trial
     from twin.learn.synthetic import synthetic_trial
 
     for k, ok in enumerate([True, True, False, True, False, None]):  # None: never evaluated (real)

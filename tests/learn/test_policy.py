@@ -5,7 +5,7 @@ import numpy as np
 
 from twin.backends.base import HandBackend, Observation
 from twin.control.base import Controller
-from twin.data.trial import read_trial
+from twin.core.trial import read_trial
 from twin.learn.policy import PolicyController, load_policy
 
 

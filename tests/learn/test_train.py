@@ -43,7 +43,7 @@ def test_outputs_checkpoint_config_and_per_domain_logs(trained_run, trial_dirs):
 
 
 def test_normalizer_fitted_on_training_split_only(trained_run, hand):
-    from twin.data.trial import read_trial
+    from twin.core.trial import read_trial
     from twin.learn.data import DataConfig, load_mixed, sequence_from_trial
     from twin.learn.normalizer import Normalizer
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from render_trials import make_trial
-from twin.data.trial import write_trial
+from twin.core.trial import write_trial
 
 
 @pytest.fixture(scope="session")

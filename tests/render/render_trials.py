@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.data.trial import SimState, Trial, TrialMeta
+from twin.core.trial import SimState, Trial, TrialMeta
 
 T_TICKS = 12
 PRESSED = 100  # a server index on the index finger (display-grid cell known from the layout)

@@ -10,7 +10,7 @@ import pytest
 
 from render_trials import IDLE, MOVE_FROM, PRESSED, T_TICKS, make_trial
 from twin.config import load_config
-from twin.data.trial import TrialError, read_trial
+from twin.core.trial import TrialError, read_trial
 from twin.render import (CameraConfig, RenderConfig, frame_layout, iter_frames, load_display_grid, probe_video,
                          read_video, render_trial)
 

@@ -38,7 +38,8 @@ from typing import Any
 import numpy as np
 
 from twin.backends.allegro_can import AllegroCAN, HardwareFault, JointState
-from twin.backends.base import HandBackend, Observation
+from twin.backends.base import HandBackend
+from twin.core.observation import Observation
 from twin.backends.xela_ws import XelaClient, expected_model
 from twin.config import config_to_dict
 from twin.hand import HandSpec, load_hand

@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from twin.backends.base import Contact, HandBackend, Observation, PrivilegedState
-from twin.data.trial import Trial, read_trial
+from twin.backends.base import HandBackend
+from twin.core.observation import Contact, Observation, PrivilegedState
+from twin.core.trial import Trial, read_trial
 from twin.hand import HandSpec, load_hand
 
 

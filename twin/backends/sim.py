@@ -7,7 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from twin.backends.base import HandBackend, Observation
+from twin.backends.base import HandBackend
+from twin.core.observation import Observation
 from twin.hand import HandSpec, load_hand
 
 
@@ -80,12 +81,7 @@ class SimBackend(HandBackend):
         sample = self.sensor.latest(self.world.time_s)
         priv = self.world.privileged_state()
         if self.world.object is not None:
-            pos, quat = self.palm_pose()
-            obj = self.world.object.spec
-            extra = dict(priv.extra)
-            extra.update(palm_pose=np.concatenate([pos, quat]), object_long=bool(obj.long), object_soft=bool(obj.soft),
-                         object_size_m=np.asarray(obj.size_m, dtype=np.float64), tactile_forces_N=sample.forces_N)
-            priv = dataclasses.replace(priv, extra=extra)
+            priv = dataclasses.replace(priv, tactile_forces_N=sample.forces_N)
         return Observation.build(self.spec, self.world.time_s, q, dq, sample.counts, priv)
 
     def command(self, leader_targets_rad: np.ndarray) -> None:
@@ -125,18 +121,8 @@ class SimBackend(HandBackend):
         self.world.retract_table()
 
     def palm_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """``palm_link`` frame position (3,) m and quaternion (4,) xyzw in the world.
-
-        PyBullet's base pose is the base's inertial (COM) frame; the URDF link frame is recovered with
-        the inverse of the inertial offset."""
-        import pybullet as pb
-
-        cid = self.world.client_id
-        pos, quat = pb.getBasePositionAndOrientation(self.world.hand_id, physicsClientId=cid)
-        local_pos, local_orn = pb.getDynamicsInfo(self.world.hand_id, -1, physicsClientId=cid)[3:5]
-        inv_pos, inv_orn = pb.invertTransform(local_pos, local_orn)
-        pos, quat = pb.multiplyTransforms(pos, quat, inv_pos, inv_orn)
-        return np.asarray(pos), np.asarray(quat)
+        """``palm_link`` frame position (3,) m and quaternion (4,) xyzw in the world (``World.palm_pose``)."""
+        return self.world.palm_pose()
 
     def table_rest_pos(self) -> np.ndarray:
         """Table position at the start of the episode (3,) m."""

@@ -5,7 +5,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from twin.backends.base import Observation
+from twin.core.observation import Observation
 
 
 @runtime_checkable

@@ -166,7 +166,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from twin.config import config_to_dict
 
         demo = config_to_dict(load_demo_config_arg(args.demo_config, args.controller or "demo", "run"))
-    from twin.data.trial import write_trial
+    from twin.core.trial import write_trial
 
     ticks = args.ticks
     if args.backend == "sim":
@@ -254,7 +254,7 @@ def _replay_candidates(folder: Path) -> list:
     """The trial files under ``folder`` as open-loop replay candidates (their objects' kind and size)."""
     from twin.control.replay import ReplayCandidate
     from twin.data.dataset import find_trials
-    from twin.data.trial import read_meta
+    from twin.core.trial import read_meta
     from twin.sim.objects import load_object_spec, object_source
 
     if not folder.is_dir():
@@ -290,7 +290,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     args.seeds = args.seeds or 5
     from twin.control.evaluate import EvalRecord, success_table, table_markdown, write_tables
     from twin.data.collect import TrialTask, collect, object_entry
-    from twin.data.trial import read_meta
+    from twin.core.trial import read_meta
     from twin.sim.objects import load_object_spec
 
     opts = {"closed_loop_ratio": args.closed_loop_ratio}

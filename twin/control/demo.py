@@ -68,8 +68,8 @@ from typing import Any
 
 import numpy as np
 
-from twin.control.evaluate import quat_to_matrix
-from twin.backends.base import Observation
+from twin.core.observation import Observation
+from twin.core.pose import quat_to_matrix
 from twin.hand.kinematics import TIP_LINKS, kinematics
 from twin.hand.spec import FINGER_JOINTS, HandSpec
 
@@ -350,13 +350,14 @@ class ScriptedDemonstrator:
     # ------------------------------------------------------------------ scene
     def _read_scene(self, obs: Observation) -> None:
         pr = obs.privileged
-        ex = pr.extra
-        pose = np.asarray(ex["palm_pose"], dtype=np.float64)
+        if pr.palm_pose is None:
+            raise ValueError("ScriptedDemonstrator needs the palm pose (obs.privileged.palm_pose)")
+        pose = np.asarray(pr.palm_pose, dtype=np.float64)
         self.R_palm = quat_to_matrix(pose[3:])
         self.p_palm = pose[:3] - (self.R_palm @ self._com_offset if self.config.palm_pose_is_inertial else 0.0)
-        self.long = bool(ex.get("object_long", False))
-        self.soft = bool(ex.get("object_soft", False))
-        self.size = np.asarray(ex.get("object_size_m", (0.05, 0.05, 0.05)), dtype=np.float64)
+        self.long = pr.object_long
+        self.soft = pr.object_soft
+        self.size = np.asarray((0.05, 0.05, 0.05) if pr.object_size_m is None else pr.object_size_m, dtype=np.float64)
         self.obj_pose = np.asarray(pr.object_pose, dtype=np.float64)
         self.yaw = object_yaw_deg(self.obj_pose[3:])
         self.table_z = float(np.asarray(pr.table_pos_m)[2])

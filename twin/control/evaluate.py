@@ -18,6 +18,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from twin.config import atomic_write_text
+from twin.core.pose import quat_to_matrix, to_frame
 
 
 @dataclass
@@ -35,16 +36,6 @@ class SuccessCriteria:
             raise ValueError("max_axis_error_deg must be in (0, 90]")
         if self.hold_s <= 0:
             raise ValueError("hold_s must be > 0")
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Quaternion (x, y, z, w) -> (3, 3) rotation."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def axis_error_deg(object_quat: np.ndarray, palm_quat: np.ndarray, object_axis=(1.0, 0.0, 0.0),
@@ -88,8 +79,8 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
     err = axis_error_deg(obs.privileged.object_pose[3:], palm_quat, object_axis, (0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
     aligned = (err <= c.max_axis_error_deg) if long_object else True
     p0 = np.asarray(obs.privileged.object_pose[:3], dtype=np.float64)
-    rel0 = _palm_frame(p0, palm_pos, palm_quat)
-    size = np.asarray(obs.privileged.extra.get("object_size_m", np.zeros(3)), dtype=np.float64)
+    rel0 = to_frame(p0, palm_pos, palm_quat)
+    size = np.zeros(3) if obs.privileged.object_size_m is None else np.asarray(obs.privileged.object_size_m, dtype=np.float64)
     axis = np.asarray(object_axis, dtype=np.float64)
     length = float(np.abs(size) @ (np.abs(axis) / np.linalg.norm(axis))) if size.shape == (3,) else 0.0
 
@@ -107,7 +98,7 @@ def evaluate_sim_grasp(backend: Any, criteria: SuccessCriteria | None = None, *,
     for k in range(n if held else 0):
         obs = backend.step()
         p = obs.privileged.object_pose[:3]
-        rel = _palm_frame(p, palm_pos, palm_quat)
+        rel = to_frame(p, palm_pos, palm_quat)
         drop = float(np.linalg.norm(rel - rel0))
         dist = palm_distance(obs.privileged.object_pose)
         worst_drop, worst_dist = max(worst_drop, drop), max(worst_dist, dist)
@@ -142,10 +133,6 @@ def object_palm_distance_m(object_pose: np.ndarray, palm_pos: np.ndarray, *, lon
         s = float(np.clip(np.dot(d, a), -length_m / 2, length_m / 2))
         d = d - s * a
     return float(np.linalg.norm(d))
-
-
-def _palm_frame(p_world: np.ndarray, palm_pos: np.ndarray, palm_quat: np.ndarray) -> np.ndarray:
-    return quat_to_matrix(palm_quat).T @ (np.asarray(p_world) - np.asarray(palm_pos))
 
 
 # ------------------------------------------------------------------ tables (Tables II–V)

@@ -8,9 +8,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from twin.backends.base import HandBackend, Observation
+from twin.backends.base import HandBackend
+from twin.core.observation import Observation
 from twin.control.base import Controller
-from twin.data.trial import ContactLog, SimState, Trial, TrialMeta
+from twin.core.trial import ContactLog, SimState, Trial, TrialMeta
 
 PAPER_TRIAL_TICKS = 630  # 31.5 s at 20 Hz
 
@@ -88,7 +89,7 @@ def run_episode(backend: HandBackend, controller: Controller, n_ticks: int | Non
     to the backend's ``episode_ticks`` (replay) or the paper's 630.
     """
     if n_ticks is None:
-        n_ticks = getattr(backend, "episode_ticks", None) or PAPER_TRIAL_TICKS
+        n_ticks = backend.episode_ticks or PAPER_TRIAL_TICKS
     obs = backend.reset(seed=seed, scene=scene)
     info = backend.metadata()
     controller.reset(info)

@@ -9,8 +9,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from twin.backends.base import Observation
-from twin.data.trial import Trial, read_trial
+from twin.core.observation import Observation
+from twin.core.trial import Trial, read_trial
 
 
 class ReplayController:

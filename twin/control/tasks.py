@@ -156,7 +156,7 @@ def evaluate_sim_trial(backend: Any, trial: Any, object_name: str) -> dict[str, 
 def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
     """The `twin collect` runner: ``task`` has ``object``, ``orientation_deg``, ``seed``, ``controller``,
     ``options``; writes one trial file atomically to ``out_path`` and returns a summary."""
-    from twin.data.trial import write_trial
+    from twin.core.trial import write_trial
 
     from twin.sim.objects import object_source
 

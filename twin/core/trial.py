@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from twin.hand.spec import N_JOINTS, N_TAXELS
+from twin.core.constants import N_JOINTS, N_TAXELS
 
 SCHEMA = "twin.trial"
 SCHEMA_VERSION = 1

@@ -159,7 +159,7 @@ def _check_sources(sources: list[str], flag: str) -> None:
 def run_export(args: argparse.Namespace) -> int:
     _check_sources(args.sources, "TRIAL_SOURCES")
     from twin.data.lerobot import DEFAULT_TASK, ExportError, export_lerobot
-    from twin.data.trial import TrialError
+    from twin.core.trial import TrialError
 
     try:
         info = export_lerobot(args.sources, args.lerobot, tactile=args.tactile, task_template=args.task or DEFAULT_TASK,
@@ -176,7 +176,7 @@ def run_export(args: argparse.Namespace) -> int:
 def run_import(args: argparse.Namespace) -> int:
     _check_sources(args.rosbag, "--rosbag")
     from twin.data.rosbag import RosbagImportConfig, RosbagImportError, import_rosbags
-    from twin.data.trial import read_meta
+    from twin.core.trial import read_meta
 
     cfg = RosbagImportConfig(joint_topic=args.joint_topic, cmd_topic=args.cmd_topic,
                              tactile_topic=args.tactile_topic, rate_hz=args.rate_hz,

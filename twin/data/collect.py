@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from twin.config import atomic_write_text, dumps_toml, tomllib
-from twin.data.trial import TrialError, TrialInfo, is_temporary, read_info
+from twin.core.trial import TrialError, TrialInfo, is_temporary, read_info
 
 DEFAULT_RUNNER = "twin.control.tasks:run_trial_task"
 

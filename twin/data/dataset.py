@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from twin.data.trial import TrialError, is_temporary, read_info
+from twin.core.trial import TrialError, is_temporary, read_info
 
 TRIAL_SUFFIXES = (".h5", ".hdf5")
 

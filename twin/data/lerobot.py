@@ -45,7 +45,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from twin.data.dataset import find_trials
-from twin.data.trial import N_JOINTS, N_TAXELS, Trial, read_trial
+from twin.core.trial import N_JOINTS, N_TAXELS, Trial, read_trial
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000

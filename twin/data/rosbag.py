@@ -39,7 +39,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from twin.data.trial import N_JOINTS, N_TAXELS, Trial, TrialMeta, write_trial
+from twin.core.trial import N_JOINTS, N_TAXELS, Trial, TrialMeta, write_trial
 
 # --- xela message definitions (xela_server_ros v1.7.6 msg/*.msg; xela_server_ros2 is identical) -------------
 XELA_SERVER_MSGS: dict[str, str] = {

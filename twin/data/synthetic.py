@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.data.trial import N_JOINTS, N_TAXELS, ContactLog, SimState, Trial, TrialMeta
+from twin.core.trial import N_JOINTS, N_TAXELS, ContactLog, SimState, Trial, TrialMeta
 
 
 def synthetic_trial(n_ticks: int = 40, *, seed: int = 0, object: str = "sponge", orientation_deg: float = 90.0,

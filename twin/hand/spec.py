@@ -17,12 +17,8 @@ import numpy as np
 
 from twin.assets import asset_dir
 from twin.config import tomllib
+from twin.core.constants import FINGERS, N_JOINTS, N_TAXELS, N_TOKENS, TOKEN_DIM
 
-N_JOINTS = 16
-N_TAXELS = 368
-N_TOKENS = 19
-TOKEN_DIM = 48  # 4x4 taxels x 3 axes
-FINGERS = ("index", "middle", "ring", "thumb")
 FINGER_JOINTS = {"index": (0, 1, 2, 3), "middle": (4, 5, 6, 7), "ring": (8, 9, 10, 11), "thumb": (12, 13, 14, 15)}
 MODULE_TYPES = {"uSPa44": 16, "uSCuAH": 30, "uSPa46": 24}
 # Host PD gains of the real hand (allegro_hand_parameters/gains_pd.yaml); tau = (kp*e - kd*qdot)/1200

@@ -69,7 +69,7 @@ def analyze(checkpoint: str | os.PathLike, trials: list[str | os.PathLike], out_
     import matplotlib.pyplot as plt
     from tqdm import tqdm
 
-    from twin.data.trial import read_trial
+    from twin.core.trial import read_trial
     from twin.hand import load_hand
     from twin.data.dataset import find_trials
 

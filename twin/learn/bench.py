@@ -111,7 +111,7 @@ def training_bench(batch: int, ticks: int, reps: int, threads: int = 1, seed: in
 
 def policy_latency(quick: bool) -> dict:
     """Per-tick latency of ``PolicyController.act`` (closed-loop ratio 0.5, 1 thread), untrained weights."""
-    from twin.backends.base import Observation
+    from twin.core.observation import Observation
     from twin.hand import load_hand
     from twin.learn.checkpoint import save_checkpoint, save_model_config
     from twin.learn.data import sequence_from_trial

@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-from twin.data.trial import Trial, read_trial
+from twin.core.trial import Trial, read_trial
 
 
 @dataclass

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from twin.backends.base import Observation
+from twin.core.observation import Observation
 from twin.learn.checkpoint import load_trained
 from twin.learn.model import closed_loop_mix
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.data.trial import Trial, TrialMeta, write_trial
+from twin.core.trial import Trial, TrialMeta, write_trial
 
 OBJECTS = ("box", "petbottle_bag", "apple", "sponge")
 FINGER_JOINTS = {"index": slice(0, 4), "middle": slice(4, 8), "ring": slice(8, 12), "thumb": slice(12, 16)}

@@ -23,7 +23,7 @@ import numpy as np
 
 def synthetic_trial(T: int, seed: int = 0):
     """A (T,)-tick sim trial with moving joints, a sliding box and pressed taxels (deterministic)."""
-    from twin.data.trial import SimState, Trial, TrialMeta
+    from twin.core.trial import SimState, Trial, TrialMeta
     from twin.hand import load_hand
 
     hand = load_hand()

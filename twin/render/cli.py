@@ -95,7 +95,7 @@ def save_render_config(cfg, path: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from twin.config import ConfigError
-    from twin.data.trial import TrialError
+    from twin.core.trial import TrialError
     from twin.render.core import render_trial
     from twin.stdio import redirect_fd
 

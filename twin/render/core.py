@@ -50,7 +50,7 @@ class RenderReport:
 
 
 def _as_trial(trial_or_path):
-    from twin.data.trial import Trial, read_trial
+    from twin.core.trial import Trial, read_trial
 
     if isinstance(trial_or_path, Trial):
         trial_or_path.validate(str(trial_or_path.path or "trial"))
@@ -162,10 +162,10 @@ def iter_frames(trial_or_path, config: RenderConfig | None = None, *, info: dict
 
 
 def render_trial(trial_or_path, out_path: str | os.PathLike, config: RenderConfig | None = None) -> RenderReport:
-    """Render a trial (a :class:`twin.data.trial.Trial` or a path) to an H.264 MP4 at ``out_path``.
+    """Render a trial (a :class:`twin.core.trial.Trial` or a path) to an H.264 MP4 at ``out_path``.
 
     One frame per tick at ``config.fps`` (0 = the trial's ``control_hz``). A bad trial file raises
-    :class:`twin.data.trial.TrialError` (from ``read_trial``) before anything is written; the MP4
+    :class:`twin.core.trial.TrialError` (from ``read_trial``) before anything is written; the MP4
     appears atomically. Returns a :class:`RenderReport`.
     """
     cfg = config or RenderConfig()

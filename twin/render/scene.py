@@ -7,8 +7,8 @@ Placement (what the trial's ``meta.params`` says, else documented defaults):
   ``twin.sim.world.hand_mount`` convention of ``WorldConfig`` (palm down, palm pad centre at
   (0, 0, ``palm_height_m``) above the rest table top at z = 0, pitched by ``hand_pitch_deg``), with
   those two values taken from ``params`` when present (any depth) and the WorldConfig defaults
-  otherwise; without ``twin.sim`` the built-in copy ``DEFAULT_HAND_POS_M`` / ``DEFAULT_HAND_QUAT_XYZW``
-  (= the WorldConfig defaults: 0.105 m, 5 deg). Real trials use the same default pose.
+  otherwise (if those values are rejected, ``DEFAULT_HAND_POS_M`` / ``DEFAULT_HAND_QUAT_XYZW``, the
+  WorldConfig defaults: 0.105 m, 5 deg). Real trials use the same default pose.
 * table: top centre ``sim.table_pos_m[t]`` (so a retracting table moves); size ``table_size_m``
   (3,) full extents from ``params`` (any depth), else ``DEFAULT_TABLE_SIZE_M``. Real trials: no table.
 * object: ``twin.sim.objects.load_object_spec(meta.object)``: rigid -> ``visual_mesh()`` at
@@ -25,7 +25,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from twin.core.pose import quat_to_matrix
 from twin.render.config import CameraConfig
+from twin.sim.config import WorldConfig
+from twin.sim.objects import load_object_spec, object_file
+from twin.sim.world import base_frame_pose, hand_mount
 from twin.stdio import import_pybullet, redirect_fd
 
 # hand_mount(WorldConfig()): palm down (palm +x = world -z, fingers along +x), pitched 5 deg
@@ -76,11 +80,6 @@ def _lookup(params: Any, key: str, depth: int = 0) -> Any:
 
 def _world_mount(params: dict) -> tuple[tuple, tuple] | None:
     """Pose from ``twin.sim.world.hand_mount`` with palm_height_m / hand_pitch_deg from ``params``."""
-    try:
-        from twin.sim.config import WorldConfig
-        from twin.sim.world import hand_mount
-    except ImportError:
-        return None
     over = {}
     for k in ("palm_height_m", "hand_pitch_deg"):
         v = _lookup(params, k)
@@ -145,10 +144,6 @@ def load_object_visual(name: str, object_toml: str = "") -> tuple[Any, str | Non
     file) if any, else the shipped object ``name``."""
     if not name and not object_toml:
         return None, None
-    try:
-        from twin.sim.objects import load_object_spec, object_file
-    except ImportError as exc:
-        return None, f"twin.sim.objects unavailable ({exc}); drawing object {name!r} as a neutral shape"
     try:
         if object_toml:
             with object_file(object_toml, name) as path:
@@ -298,8 +293,7 @@ class Scene:
 
     def auto_target(self) -> tuple[float, float, float]:
         """Default look-at point: 6 cm along the fingers from the hand base, 4 cm lower (world)."""
-        p = self.p
-        R = np.asarray(p.getMatrixFromQuaternion(self.placement.hand_quat_xyzw, physicsClientId=self.cid), float).reshape(3, 3)
+        R = quat_to_matrix(self.placement.hand_quat_xyzw)
         pt = np.asarray(self.placement.hand_pos_m) + R @ np.array([0.0, 0.0, 0.06]) + np.array([0.0, 0.0, -0.04])
         return tuple(float(x) for x in pt)
 
@@ -334,12 +328,9 @@ class Scene:
                 st = p.getLinkState(self.hand_id, self.link_index[link], computeForwardKinematics=True,
                                     physicsClientId=cid)
                 pos, orn = st[4], st[5]
-            else:  # the base (palm_link): the URDF frame = COM pose * inverse(local inertial frame)
-                com_pos, com_orn = p.getBasePositionAndOrientation(self.hand_id, physicsClientId=cid)
-                dyn = p.getDynamicsInfo(self.hand_id, -1, physicsClientId=cid)
-                ipos, iorn = p.invertTransform(dyn[3], dyn[4], physicsClientId=cid)
-                pos, orn = p.multiplyTransforms(com_pos, com_orn, ipos, iorn, physicsClientId=cid)
-            poses[link] = (np.asarray(pos), np.asarray(p.getMatrixFromQuaternion(orn, physicsClientId=cid)).reshape(3, 3))
+            else:  # the base (palm_link): its URDF frame, not the engine's centre-of-mass frame
+                pos, orn = base_frame_pose(cid, self.hand_id)
+            poses[link] = (np.asarray(pos), quat_to_matrix(orn))
         for link, (pos, R) in poses.items():
             m = lay.link == link
             out[m] = pos + lay.pos_m[m] @ R.T

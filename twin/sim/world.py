@@ -23,9 +23,9 @@ from typing import NamedTuple
 
 import numpy as np
 import pybullet as p
-from scipy.spatial.transform import Rotation
 
-from twin.backends.base import Contact, PrivilegedState
+from twin.core.observation import Contact, PrivilegedState
+from twin.core.pose import matrix_to_quat, rotation_about
 from twin.hand import HandSpec, load_hand
 from twin.hand.spec import PD_DIVISOR
 from twin.sim.config import SceneConfig, WorldConfig
@@ -63,13 +63,25 @@ class ObjectBody(NamedTuple):
     is_soft: bool
 
 
+def base_frame_pose(client_id: int, body_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """World pose (position (3,) m, quaternion xyzw (4,)) of a body's base URDF link frame.
+
+    PyBullet reports the base pose of its inertial (centre-of-mass) frame; the URDF link frame is
+    that pose times the inverse of the local inertial offset (PyBullet's own transform calls)."""
+    pos, quat = p.getBasePositionAndOrientation(body_id, physicsClientId=client_id)
+    local_pos, local_orn = p.getDynamicsInfo(body_id, -1, physicsClientId=client_id)[3:5]
+    inv_pos, inv_orn = p.invertTransform(local_pos, local_orn)
+    pos, quat = p.multiplyTransforms(pos, quat, inv_pos, inv_orn)
+    return np.asarray(pos), np.asarray(quat)
+
+
 def hand_mount(config: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
     """Palm base pose (position (3,), quaternion xyzw (4,)) for ``config`` (palm down, pitched)."""
     r0 = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # columns: palm x, y, z in world
-    rot = Rotation.from_euler("y", config.hand_pitch_deg, degrees=True).as_matrix() @ r0
+    rot = rotation_about("y", config.hand_pitch_deg) @ r0
     pad = np.array([0.0, 0.0, config.palm_height_m])
     pos = pad - rot @ PALM_PAD_LOCAL
-    return pos, Rotation.from_matrix(rot).as_quat()
+    return pos, matrix_to_quat(rot)
 
 
 class World:
@@ -371,7 +383,7 @@ class World:
         u, _, vt = np.linalg.svd(b.T @ a)  # Kabsch: best rotation rest -> current
         d = np.sign(np.linalg.det(u @ vt))
         rot = u @ np.diag([1, 1, d]) @ vt
-        return Rotation.from_matrix(rot).as_quat()
+        return matrix_to_quat(rot)
 
     def soft_nodes(self) -> np.ndarray | None:
         """(N, 3) FEM node positions (m, world frame) in the order of ``ObjectSpec.render_faces()``; None if rigid."""
@@ -440,12 +452,23 @@ class World:
         pts = p.getClosestPoints(self.hand_id, self.object.body_id, 0.0, physicsClientId=self.client_id)
         return float(max([0.0] + [-c[8] for c in pts]))
 
+    def palm_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """``palm_link`` URDF frame in the world: position (3,) m, quaternion (4,) xyzw."""
+        return base_frame_pose(self.client_id, self.hand_id)
+
     def privileged_state(self) -> PrivilegedState:
-        """Ground truth: object pose (7,), table top (3,), soft nodes (N, 3) or None, hand-object contacts."""
-        name = self.object.spec.name if self.object else ""
-        return PrivilegedState(object_name=name, object_pose=self.object_pose(), table_pos_m=self.table_position(),
-                               object_nodes_m=self.soft_nodes(), contacts=self.contacts(),
-                               extra={"time_s": self.time_s, "table_retracted": self.table_retracted})
+        """Ground truth: object pose (7,), table top (3,), soft nodes (N, 3) or None, hand-object
+        contacts, the palm pose (7,) and the object's traits (no tactile forces: the sensor adds them)."""
+        obj = self.object.spec if self.object else None
+        traits = {}
+        if obj is not None:
+            pos, quat = self.palm_pose()
+            traits = dict(palm_pose=np.concatenate([pos, quat]), object_long=bool(obj.long),
+                          object_soft=bool(obj.soft), object_size_m=np.asarray(obj.size_m, dtype=np.float64))
+        return PrivilegedState(object_name=obj.name if obj else "", object_pose=self.object_pose(),
+                               table_pos_m=self.table_position(), object_nodes_m=self.soft_nodes(),
+                               contacts=self.contacts(), time_s=self.time_s, table_retracted=self.table_retracted,
+                               **traits)
 
     def scene_params(self) -> dict:
         """The scene as sampled at the last reset (randomised values included), JSON-able."""

@@ -84,7 +84,7 @@ def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | N
 
 def load_recording(sources: list[str | os.PathLike]) -> Recording:
     """Read xela JSON frames / JSON-lines recordings / trial files (files, directories or globs)."""
-    from twin.data.trial import read_trial
+    from twin.core.trial import read_trial
 
     paths: list[Path] = []
     for s in sources:
@@ -104,7 +104,7 @@ def load_recording(sources: list[str | os.PathLike]) -> Recording:
     models: dict[str, str] = {}
     for p in paths:
         if p.suffix in TRIAL_SUFFIXES:
-            from twin.data.trial import TrialError
+            from twin.core.trial import TrialError
 
             try:
                 tr = read_trial(p, load_sim=False)

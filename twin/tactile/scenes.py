@@ -1,7 +1,7 @@
 """Small raw-PyBullet scenes for the tactile tests and the ``tactile`` bench section.
 
 They build the hand (fixed base, joints held by stiff position motors) and simple objects
-directly on a client, without ``twin.sim``. Every call passes ``physicsClientId``.
+directly on a client, without a ``twin.sim.World``. Every call passes ``physicsClientId``.
 """
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
+from twin.core.pose import matrix_to_quat, quat_to_matrix
 from twin.hand import HandSpec
+from twin.sim.world import base_frame_pose
 
 
 @dataclass(frozen=True)
@@ -70,34 +72,16 @@ def module_frame(scene: HandScene, module_id: str) -> tuple[np.ndarray, np.ndarr
 def link_pose(client_id: int, body_id: int, link: int) -> tuple[np.ndarray, np.ndarray]:
     """World pose (pos (3,), rot (3, 3)) of a link's URDF frame (link -1 = base link frame, not its COM)."""
     if link == -1:
-        pos, orn = p.getBasePositionAndOrientation(body_id, physicsClientId=client_id)
-        ipos, iorn = p.getDynamicsInfo(body_id, -1, physicsClientId=client_id)[3:5]
-        inv = p.invertTransform(ipos, iorn)
-        pos, orn = p.multiplyTransforms(pos, orn, inv[0], inv[1])
+        pos, orn = base_frame_pose(client_id, body_id)
     else:
         st = p.getLinkState(body_id, link, computeForwardKinematics=1, physicsClientId=client_id)
         pos, orn = st[4], st[5]
-    return np.array(pos), np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    return np.array(pos), quat_to_matrix(orn)
 
 
 def quat_from_axes(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[float, float, float, float]:
     """Quaternion (x, y, z, w) of the rotation with columns x, y, z."""
-    m = np.stack([x, y, z], axis=1)
-    tr = np.trace(m)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k]) * 2
-        q = [0.0] * 4
-        q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-        q[3] = (m[k, j] - m[j, k]) / s
-    q = np.array(q) / np.linalg.norm(q)
-    return tuple(float(v) for v in q)
+    return tuple(float(v) for v in matrix_to_quat(np.stack([x, y, z], axis=1)))
 
 
 def make_box(client_id: int, half_extents_m, pos, orn=(0, 0, 0, 1), mass_kg: float = 0.05,
