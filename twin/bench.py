@@ -21,7 +21,7 @@ from twin.stdio import redirect_fd
 BENCH_SECTIONS = {
     "sim": "twin.sim.bench:bench",            # ms per tick, real-time factor, physics-only cost
     "tactile": "twin.tactile.bench:bench",    # emulation cost per sample vs physics
-    "collect": "twin.data.bench:bench",       # trials per hour, 1 vs 2 workers
+    "collect": "twin.orchestrate.bench:bench",  # trials per hour, 1 vs 2 workers
     "render": "twin.render.bench:bench",      # frames per second, 1 vs 2 workers
     "learn": "twin.learn.bench:bench",        # training step time, old vs fused (fp32, bf16), inference latency
 }

@@ -26,8 +26,8 @@ from collections.abc import Callable
 VERB_MODULES = [
     "twin.hand.cli",      # info
     "twin.tactile.cli",   # calibrate
-    "twin.control.cli",   # run, eval
-    "twin.data.cli",      # collect, export, import
+    "twin.orchestrate.cli",  # run, eval, collect
+    "twin.data.cli",      # export, import
     "twin.render.cli",    # render
     "twin.learn.cli",     # train, analyze
     "twin.bench",         # bench

@@ -10,7 +10,7 @@ import pytest
 from twin.config import load_config, save_config
 from twin.control.demo import FINGERS, TICK_S, DemoConfig, ScriptedDemonstrator, object_yaw_deg
 from twin.control.evaluate import axis_error_deg, object_palm_distance_m
-from twin.control.tasks import evaluate_sim_trial, run_sim_trial
+from twin.orchestrate.tasks import evaluate_sim_trial, run_sim_trial
 
 
 def test_config_round_trip_and_validation(tmp_path):
@@ -57,7 +57,7 @@ def test_a_long_object_held_near_one_end_is_at_the_hand():
 
 def test_demonstrator_is_deterministic_for_the_same_observations(hand):
     from twin.backends.sim import SimBackend
-    from twin.control.tasks import build_scene
+    from twin.orchestrate.tasks import build_scene
 
     with SimBackend() as b:
         obs = b.reset(seed=1, scene=build_scene("corrugated_box", 45.0, 1))
@@ -137,7 +137,7 @@ def _demo_episode(obj: str, yaw_deg: float | None, seed: int, ticks: int, **conf
     config = {**UNBOUNDED, **config}
     from twin.backends.sim import SimBackend
     from twin.control.loop import run_episode
-    from twin.control.tasks import build_scene
+    from twin.orchestrate.tasks import build_scene
 
     with SimBackend() as b:
         ctrl = ScriptedDemonstrator(b.spec, DemoConfig(**config))
@@ -254,7 +254,7 @@ def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
     # far-end alignment pull turned the FEM bag 3.4° where a rigid body of the same size turned 14.6°
     from twin.backends.sim import SimBackend
     from twin.control.loop import run_episode
-    from twin.control.tasks import build_scene
+    from twin.orchestrate.tasks import build_scene
     from twin.assets import asset_path
 
     rigid = tmp_path / "pet_bottle_bag_rigid.toml"
@@ -280,7 +280,7 @@ def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
 
 
 def test_search_variants_are_reproducible_and_leave_the_first_try_as_given():
-    from twin.control.tasks import VARIANT_FIELDS, VARIANT_SPREAD, demo_variant
+    from twin.orchestrate.tasks import VARIANT_FIELDS, VARIANT_SPREAD, demo_variant
 
     assert demo_variant({"lead_rad": 0.3}, 0, 7) == {"lead_rad": 0.3}
     v = demo_variant({"lead_rad": 0.3}, 1, 7)
@@ -293,8 +293,8 @@ def test_search_variants_are_reproducible_and_leave_the_first_try_as_given():
 
 
 def test_a_search_reruns_a_failed_scene_and_the_trial_file_lists_the_attempts(tmp_path):
-    from twin.control.tasks import demo_variant, run_trial_task
-    from twin.data.collect import TrialTask
+    from twin.orchestrate.tasks import demo_variant, run_trial_task
+    from twin.orchestrate.plan import TrialTask
     from twin.core.trial import read_meta
 
     task = TrialTask(object="corrugated_box", orientation_deg=90.0, seed=3, options={"attempts": 2, "ticks": 8})

@@ -83,7 +83,7 @@ def test_eval_runs_the_seeds_asked_for_and_tables_a_search_by_try(tmp_path, twin
 
 
 def test_eval_table_runs_the_papers_conditions(tmp_path, twin_cli):
-    from twin.control.cli import PAPER_TABLES
+    from twin.orchestrate.plan import PAPER_TABLES
 
     twin_cli("eval", "--table", "III", "--seeds", "1", "--ticks", "1", "--out", "t3", cwd=tmp_path)
     with open(tmp_path / "t3" / "success_demo.csv") as f:

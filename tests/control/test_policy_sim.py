@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from twin.config import dumps_toml
-from twin.control.tasks import run_sim_trial
+from twin.orchestrate.tasks import run_sim_trial
 from twin.core.trial import read_trial, write_trial
 
 

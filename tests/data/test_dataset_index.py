@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from twin.data import write_trial
-from twin.data.collect import paper_plan
+from twin.orchestrate.plan import paper_plan
 from twin.data.dataset import TrialIndex, find_trials
 from twin.data.synthetic import synthetic_trial
 

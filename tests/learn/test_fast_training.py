@@ -235,9 +235,8 @@ def test_schedule_clipping_and_closed_loop_training_recorded(tmp_path, trial_dir
     assert saved.optim.warmup_steps == 2 and saved.optim.closed_loop_ratio == 0.5
 
 
-def test_best_checkpoint_by_closed_loop_success(tmp_path, trial_dirs, monkeypatch):
+def test_best_checkpoint_by_closed_loop_success(tmp_path, trial_dirs):
     """best.pt = the highest success rate on eval_scenes (ties: lower val loss), whatever the val loss."""
-    import twin.learn.train as tr
     from twin.learn.train import EvalScene, train
 
     rates = iter([0.0, 1.0, 0.5])  # evaluations at steps 2, 4 and 6 (the end)
@@ -249,11 +248,10 @@ def test_best_checkpoint_by_closed_loop_success(tmp_path, trial_dirs, monkeypatc
         return [{"object": s.object, "orientation_deg": s.orientation_deg, "seed": s.seed, "success": i < r * len(scenes),
                  "aligned": True, "held": False, "axis_error_deg": 1.0} for i, s in enumerate(scenes)]
 
-    monkeypatch.setattr(tr, "evaluate_in_sim", fake_eval)
     cfg = _tiny_cfg(tmp_path, trial_dirs, "sel")
     cfg.eval_every_steps, cfg.eval_ticks, cfg.eval_closed_loop_ratio = 2, 25, 0.5
     cfg.eval_scenes = [EvalScene("corrugated_box", 90.0, 0), EvalScene("sponge", 90.0, 1)]
-    res = train(cfg, progress=False, tensorboard=False)
+    res = train(cfg, progress=False, tensorboard=False, sim_evaluator=fake_eval)
     assert [c[0] for c in calls] == [2, 4, 6] and calls[0][1:] == (2, 25, 0.5)
     best = torch.load(res.best, weights_only=True)
     assert best["step"] == 4 and best["extra"]["best_success"] == 1.0 and res.best_success == 1.0
@@ -266,11 +264,12 @@ def test_best_checkpoint_by_closed_loop_success(tmp_path, trial_dirs, monkeypatc
 def test_sim_eval_runs_the_policy_in_the_sim(tmp_path, trial_dirs):
     """The real closed-loop evaluation through the sim backend at a tiny episode length."""
     from twin.learn.train import EvalScene, train
+    from twin.orchestrate.campaigns import evaluate_in_sim
 
     cfg = _tiny_cfg(tmp_path, trial_dirs, "sim", steps=2)
     cfg.eval_every_steps, cfg.eval_ticks = 2, 10
     cfg.eval_scenes = [EvalScene("corrugated_box", 90.0, 0)]
-    res = train(cfg, progress=False, tensorboard=False)
+    res = train(cfg, progress=False, tensorboard=False, sim_evaluator=evaluate_in_sim)
     rows = list(csv.DictReader(open(res.out_dir / "sim_eval.csv")))
     assert len(rows) == 1 and rows[0]["object"] == "corrugated_box" and rows[0]["success"] in ("True", "False")
     assert float(rows[0]["axis_error_deg"]) >= 0.0

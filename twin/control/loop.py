@@ -7,10 +7,12 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+from tqdm import tqdm
 
 from twin.backends.base import HandBackend
-from twin.core.observation import Observation
+from twin.config import config_to_dict
 from twin.control.base import Controller
+from twin.core.observation import Observation
 from twin.core.trial import ContactLog, SimState, Trial, TrialMeta
 
 PAPER_TRIAL_TICKS = 630  # 31.5 s at 20 Hz
@@ -99,8 +101,6 @@ def run_episode(backend: HandBackend, controller: Controller, n_ticks: int | Non
     t0 = time.monotonic()
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=n_ticks, desc=f"{info.get('object', 'episode')}", unit="tick", leave=False)
     try:
         for tick in range(n_ticks):
@@ -134,8 +134,6 @@ def run_episode(backend: HandBackend, controller: Controller, n_ticks: int | Non
     )
     cfg = getattr(controller, "config", None)
     if cfg is not None and dataclasses.is_dataclass(cfg):
-        from twin.config import config_to_dict
-
         meta.extra["controller_config"] = config_to_dict(cfg)  # e.g. the demonstrator's DemoConfig
     log = getattr(controller, "log", None)
     if isinstance(log, list) and log:  # e.g. the demonstrator's decisions: (tick, phase, note)

@@ -39,6 +39,7 @@ def _train(args: argparse.Namespace) -> int:
     except FileNotFoundError as exc:
         raise UsageError("--config", str(exc)) from None
     from twin.learn.train import load_train_config, train
+    from twin.orchestrate.campaigns import evaluate_in_sim
 
     try:
         cfg = load_train_config(path)
@@ -46,7 +47,7 @@ def _train(args: argparse.Namespace) -> int:
         raise UsageError("--config", str(exc)) from None
     try:
         res = train(cfg, out_dir=args.out, device=args.device, steps=args.steps, resume=args.resume,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, sim_evaluator=evaluate_in_sim)
     except (FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"twin train: {exc}", file=sys.stderr)
         return 2

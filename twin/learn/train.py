@@ -34,18 +34,22 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from tqdm import tqdm
 
 from twin.config import config_to_dict, load_config, save_config
+from twin.hand import load_hand
 from twin.learn.checkpoint import (NORMALIZER_JSON, load_model_config, read_checkpoint, save_checkpoint,
                                    save_model_config)
 from twin.learn.data import Batch, DataConfig, MixedDataset, TrialSequence, collate, load_mixed
 from twin.learn.loss import MODALITIES, LossTerms, sequence_loss
 from twin.learn.model import ModelConfig, TactileModel, parameter_counts
 from twin.learn.normalizer import Normalizer
+from twin.sim.objects import load_object_spec
 
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -99,7 +103,7 @@ class OptimConfig:
 
 @dataclass
 class EvalScene:
-    """One validation scene of the closed-loop sim evaluation (``twin.control.tasks.run_sim_trial``)."""
+    """One validation scene of the closed-loop sim evaluation (``twin.orchestrate.tasks.run_sim_trial``)."""
 
     object: str = "corrugated_box"  # objects/<name>.toml or an object file
     orientation_deg: float = 90.0  # object yaw relative to the palm axis, deg (short objects: one pose)
@@ -206,8 +210,6 @@ def init_distributed(device: str) -> tuple[DistInfo, torch.device]:
     """Join the process group of a ``torchrun`` launch (``WORLD_SIZE`` > 1 in the environment) and pick
     this process's device: ``cuda:LOCAL_RANK`` with nccl when ``device`` resolves to CUDA, else the CPU
     with gloo. Without a launch (or a group already open): (rank 0 of 1 or the open group, the device)."""
-    import torch.distributed as dist
-
     dev = resolve_device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if dist.is_available() and dist.is_initialized():
@@ -238,8 +240,6 @@ def allreduce_gradients(params, world: int) -> None:
     """Average the ``.grad`` of ``params`` over the ``world`` processes (one flat all-reduce; a missing
     gradient counts as zeros). With equal shares of a batch and a per-sequence mean loss this gives the
     gradient of the whole batch."""
-    import torch.distributed as dist
-
     params = [p for p in params if p.requires_grad]
     for p in params:
         if p.grad is None:
@@ -258,7 +258,6 @@ def _allreduce_mean(x: float, world: int, device: torch.device) -> float:
     """Mean of a float over the processes (the float itself when world is 1)."""
     if world == 1:
         return x
-    import torch.distributed as dist
 
     t = torch.tensor([x], dtype=torch.float64, device=device)
     dist.all_reduce(t, op=dist.ReduceOp.SUM)
@@ -385,32 +384,13 @@ class MetricLog:
 SIM_EVAL_FIELDS = ["step", "object", "orientation_deg", "seed", "success", "aligned", "held", "axis_error_deg"]
 
 
-def evaluate_in_sim(checkpoint: str | os.PathLike, scenes: list[EvalScene], ticks: int,
-                    closed_loop_ratio: float = 0.5) -> list[dict[str, Any]]:
-    """Run the policy of ``checkpoint`` (model.json + normalizer.json beside it) closed-loop in the sim on
-    each scene (``twin.control.tasks.run_sim_trial``, ``ticks`` control ticks, then the paper's success
-    check); one row per scene: object, orientation_deg, seed, success, aligned, held, axis_error_deg.
-    Restores this process's torch thread count (the policy sets its own)."""
-    from twin.control.tasks import run_sim_trial
-
-    threads = torch.get_num_threads()
-    rows = []
-    try:
-        for sc in scenes:
-            tr = run_sim_trial(sc.object, sc.orientation_deg, sc.seed, "policy", ticks=ticks, evaluate=True,
-                               options={"checkpoint": str(checkpoint), "closed_loop_ratio": closed_loop_ratio})
-            ok = tr.meta.success or {}
-            rows.append({"object": sc.object, "orientation_deg": sc.orientation_deg, "seed": sc.seed,
-                         "success": bool(ok.get("success", False)), "aligned": bool(ok.get("aligned", False)),
-                         "held": bool(ok.get("held", False)), "axis_error_deg": ok.get("axis_error_deg", "")})
-    finally:
-        torch.set_num_threads(threads)
-    return rows
+SimEvaluator = Callable[[Path, list[EvalScene], int, float], list[dict[str, Any]]]
+"""``(checkpoint, scenes, ticks, closed_loop_ratio) -> rows``: the policy of ``checkpoint`` run closed loop in the
+sim on each scene, one row per scene with the keys of ``SIM_EVAL_FIELDS`` but ``step``
+(``twin.orchestrate.campaigns.evaluate_in_sim``; ``twin train`` passes it)."""
 
 
 def _check_eval_scenes(scenes: list[EvalScene]) -> None:
-    from twin.sim.objects import load_object_spec
-
     for i, sc in enumerate(scenes):
         try:
             load_object_spec(sc.object)
@@ -420,8 +400,11 @@ def _check_eval_scenes(scenes: list[EvalScene]) -> None:
 
 def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device: str | None = None,
           steps: int | None = None, resume: bool = False, progress: bool = True, tensorboard: bool = True,
-          config_path: str | None = None) -> TrainResult:
+          config_path: str | None = None, sim_evaluator: SimEvaluator | None = None) -> TrainResult:
     """Train ``cfg`` (overrides: ``out_dir``, ``device``, ``steps``); ``resume`` continues from last.pt.
+
+    ``sim_evaluator`` runs the closed-loop evaluation on ``cfg.eval_scenes`` (needed when the config has
+    eval scenes; the training loop itself never runs the sim).
 
     Inside a ``torchrun`` launch each process trains on its share of every batch (see the module
     docstring); the returned TrainResult is the same on every rank (``rank`` tells which one this is).
@@ -437,20 +420,14 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
     dist_info, dev = init_distributed(oc.device)
     try:
         return _train(cfg, out, dev, dist_info, resume, progress and dist_info.is_main,
-                      tensorboard and dist_info.is_main)
+                      tensorboard and dist_info.is_main, sim_evaluator)
     finally:
         if dist_info.initialized_here:
-            import torch.distributed as dist
-
             dist.destroy_process_group()
 
 
 def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, resume: bool, progress: bool,
-           tensorboard: bool) -> TrainResult:
-    from tqdm import tqdm
-
-    from twin.hand import load_hand
-
+           tensorboard: bool, sim_evaluator: SimEvaluator | None) -> TrainResult:
     oc = cfg.optim
     rank, world, main = dist_info.rank, dist_info.world, dist_info.is_main
     shard([None] * oc.batch_size, 0, world)  # raises unless batch_size is a multiple of the processes
@@ -460,6 +437,9 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
     k = {"joint": oc.k_joint, "leader": oc.k_leader, "tactile": oc.k_tactile}
     if cfg.sim_eval:
         _check_eval_scenes(cfg.eval_scenes)
+        if sim_evaluator is None:
+            raise ValueError("eval_scenes: closed-loop evaluation needs a sim_evaluator "
+                             "(twin.orchestrate.campaigns.evaluate_in_sim)")
 
     spec = load_hand()
     ds: MixedDataset = load_mixed(cfg.data, spec, progress=progress)
@@ -501,7 +481,6 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         step, best_val = int(blob["step"]), float(blob["best_val"])
         best_success = float((blob.get("extra") or {}).get("best_success", -1.0))
     if world > 1:  # the same start on every rank (the seed already makes it so; this makes it certain)
-        import torch.distributed as dist
 
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
@@ -554,7 +533,7 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         cand = out / "eval_candidate.pt"
         save_checkpoint(cand, model=model, step=step)
         try:
-            sim_rows = evaluate_in_sim(cand, cfg.eval_scenes, cfg.eval_ticks, cfg.eval_closed_loop_ratio)
+            sim_rows = sim_evaluator(cand, cfg.eval_scenes, cfg.eval_ticks, cfg.eval_closed_loop_ratio)
         finally:
             cand.unlink(missing_ok=True)
         rate = sum(r["success"] for r in sim_rows) / len(sim_rows)
@@ -619,8 +598,6 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
             save_best()
         log.close()
     if world > 1:
-        import torch.distributed as dist
-
         dist.barrier()
     return TrainResult(out, last_path, best_path, step, train_hist, val_metrics, counts, rank,
                        best_success if cfg.sim_eval else None)
@@ -630,13 +607,7 @@ def load_train_config(path: str | os.PathLike) -> TrainConfig:
     return load_config(TrainConfig, path)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m twin.learn.train --config ...`` = ``twin train --config ...`` (the entry point for
-    ``torchrun --nproc_per_node N -m twin.learn.train --config ...``)."""
-    from twin.cli import main as twin_main
+if __name__ == "__main__":  # `torchrun ... -m twin.learn.train --config ...` = `twin train --config ...`
+    from twin.cli import main
 
-    return twin_main(["train", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(main(["train", *sys.argv[1:]]))

@@ -89,7 +89,7 @@ def _world_trial(object_name: str, n_ticks: int) -> dict:
     """The real trial scene: the sim backend driven by the scripted demonstrator; per tick, the
     physics (substeps_per_tick engine steps incl. the PD law) and one full sensor sample, timed apart."""
     from twin.backends import make_backend
-    from twin.control.tasks import make_controller
+    from twin.orchestrate.tasks import make_controller
 
     with make_backend("sim") as b:
         obs = b.reset(seed=0, scene=object_name)

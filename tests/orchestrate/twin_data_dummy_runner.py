@@ -1,4 +1,4 @@
-"""A stand-in for twin.control.tasks:run_trial_task used by the tests/data suite (no physics).
+"""A stand-in for twin.orchestrate.tasks:run_trial_task used by the collection tests (no physics).
 
 ``run(task, out_path)`` writes one small synthetic trial with ``write_trial`` and returns a summary.
 Behaviour knobs (so CLI subprocess tests can steer it):

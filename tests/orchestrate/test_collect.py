@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from twin.data import read_trial, write_trial
-from twin.data.collect import (CollectError, TrialTask, collect, paper_plan, plan_tasks)
+from twin.orchestrate.collect import CollectError, collect
+from twin.orchestrate.plan import TrialTask, paper_plan, plan_tasks
 from twin.data.synthetic import synthetic_trial
 
 HERE = Path(__file__).resolve().parent

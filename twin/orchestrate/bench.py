@@ -1,9 +1,9 @@
 """`twin bench` section "collect": trials per hour with 1 and 2 worker processes, measured in one run.
 
-Uses the real runner (``twin.control.tasks:run_trial_task``) through the same ``collect()`` path as
+Uses the real runner (``twin.orchestrate.tasks:run_trial_task``) through the same ``collect()`` path as
 `twin collect`, with short trials (``options={"ticks": ...}``, 40 ticks = 2 s quick, 100 otherwise).
 When the real runner is not importable or fails, the section says so and also times the engine alone
-with a synthetic runner (``twin.data.bench:synthetic_runner``, no physics) so the pool's overhead and
+with a synthetic runner (``twin.orchestrate.bench:synthetic_runner``, no physics) so the pool's overhead and
 scaling are still visible; those numbers carry the ``engine_`` prefix.
 """
 from __future__ import annotations
@@ -12,7 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from twin.data.collect import DEFAULT_RUNNER, CollectError, collect, plan_tasks, resolve_runner
+from twin.orchestrate.collect import DEFAULT_RUNNER, CollectError, collect, resolve_runner
+from twin.orchestrate.plan import plan_tasks
 
 
 def synthetic_runner(task, out_path: Path) -> dict:
@@ -61,5 +62,5 @@ def bench(quick: bool = False) -> dict:
         res["runner"] = "unavailable"
         res["real_runner_unavailable"] = str(exc)
     if not real_ok:
-        _measure("twin.data.bench:synthetic_runner", {"n_ticks": 630}, n, "engine_", res)
+        _measure("twin.orchestrate.bench:synthetic_runner", {"n_ticks": 630}, n, "engine_", res)
     return res

@@ -10,7 +10,16 @@ from typing import Any
 
 import numpy as np
 
+from twin.backends.sim import SimBackend, SimBackendConfig
+from twin.config import config_from_dict, config_to_dict
+from twin.control.demo import DemoConfig, ScriptedDemonstrator
+from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
 from twin.control.loop import PAPER_TRIAL_TICKS, run_episode
+from twin.control.replay import HoldController, ReplayController
+from twin.core.trial import write_trial
+from twin.orchestrate.plan import TrialTask
+from twin.sim.config import SceneConfig
+from twin.sim.objects import load_object_spec, object_source
 
 CONTROLLERS = ("demo", "hold", "replay", "policy")
 
@@ -24,24 +33,17 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
     if demo and name != "demo":
         raise ValueError(f"demonstrator options given for controller {name!r}")
     if name == "demo":
-        from twin.config import config_from_dict
-        from twin.control.demo import DemoConfig, ScriptedDemonstrator
-
         return ScriptedDemonstrator(spec, config_from_dict(DemoConfig, demo or {}, "demo options"))
     if name == "hold":
-        from twin.control.replay import HoldController
-
         return HoldController(spec.home_rad)
     if name == "replay":
         if trial is None:
             raise ValueError("controller 'replay' needs a trial file (--trial)")
-        from twin.control.replay import ReplayController
-
         return ReplayController(trial)
     if name == "policy":
         if checkpoint is None:
             raise ValueError("controller 'policy' needs --checkpoint")
-        from twin.learn.policy import load_policy
+        from twin.learn.policy import load_policy  # torch: imported only when a policy runs
 
         return load_policy(checkpoint, closed_loop_ratio=closed_loop_ratio, device=device)
     raise ValueError(f"unknown controller {name!r}; expected one of {CONTROLLERS}")
@@ -49,9 +51,6 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
 
 def build_scene(object_name: str, orientation_deg: float | None, seed: int, options: dict[str, Any] | None = None):
     """The SceneConfig of a task (``options['scene']`` overrides fields, e.g. randomisation)."""
-    from twin.config import config_from_dict, config_to_dict
-    from twin.sim.config import SceneConfig
-
     base = config_to_dict(SceneConfig())
     base["object"] = object_name
     if orientation_deg is not None and np.isfinite(orientation_deg):
@@ -72,9 +71,6 @@ def demo_variant(demo: dict[str, Any] | None, attempt: int, seed: int) -> dict[s
     """The DemoConfig overrides of search attempt ``attempt`` on the scene of ``seed``: attempt 0 is ``demo``
     unchanged; a later one scales each of ``VARIANT_FIELDS`` by a factor in 1 +- VARIANT_SPREAD drawn from
     an RNG of (seed, attempt), so a search is reproducible from its seed."""
-    from twin.config import config_from_dict, config_to_dict
-    from twin.control.demo import DemoConfig
-
     if attempt == 0:
         return dict(demo or {})
     base = config_to_dict(config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
@@ -119,9 +115,6 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
 
 def _run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, controller: str, *, ticks: int,
                    evaluate: bool, options: dict[str, Any], progress: bool, early_table_retract_tick: int | None):
-    from twin.backends.sim import SimBackend, SimBackendConfig
-    from twin.config import config_from_dict
-
     cfg = config_from_dict(SimBackendConfig, options.get("backend", {}), "backend options")
     scene = build_scene(object_name, orientation_deg, seed, options)
     with SimBackend(cfg) as backend:
@@ -146,24 +139,16 @@ def _run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, c
 def evaluate_sim_trial(backend: Any, trial: Any, object_name: str) -> dict[str, Any]:
     """The paper's success check on a sim episode just run on ``backend`` (still open): the trial's last
     leader command stays applied while the table moves away (``evaluate_sim_grasp``)."""
-    from twin.control.evaluate import SuccessCriteria, evaluate_sim_grasp
-    from twin.sim.objects import load_object_spec
-
     backend.command(trial.leader_rad[-1])
     return evaluate_sim_grasp(backend, SuccessCriteria(), long_object=load_object_spec(object_name).long)
 
 
-def run_trial_task(task: Any, out_path: str | os.PathLike) -> dict[str, Any]:
-    """The `twin collect` runner: ``task`` has ``object``, ``orientation_deg``, ``seed``, ``controller``,
-    ``options``; writes one trial file atomically to ``out_path`` and returns a summary."""
-    from twin.core.trial import write_trial
-
-    from twin.sim.objects import object_source
-
-    opts = dict(getattr(task, "options", {}) or {})
-    text = getattr(task, "object_toml", "")  # an object file of the user's travels as text: run it from a copy
+def run_trial_task(task: TrialTask, out_path: str | os.PathLike) -> dict[str, Any]:
+    """The `twin collect` runner: writes the trial of ``task`` atomically to ``out_path`` and returns a summary."""
+    opts = dict(task.options)
+    text = task.object_toml  # an object file of the user's travels as text: run it from a copy
     with object_source(task.object, text) as obj:
-        trial = run_sim_trial(str(obj), task.orientation_deg, int(task.seed), getattr(task, "controller", "demo"),
+        trial = run_sim_trial(str(obj), task.orientation_deg, int(task.seed), task.controller,
                               ticks=int(opts.pop("ticks", PAPER_TRIAL_TICKS)), evaluate=bool(opts.pop("evaluate", True)),
                               options=opts)
     if text:

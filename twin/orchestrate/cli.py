@@ -1,11 +1,16 @@
-"""`twin run` (one trial on sim | replay | real) and `twin eval` (success tables)."""
+"""`twin run` (one trial on sim | replay | real), `twin eval` (success tables) and `twin collect`
+(parallel, resumable trial collection)."""
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from twin.cli import UsageError, number_in
+from twin.orchestrate.plan import (PAPER_ORIENTATIONS_DEG, PAPER_TABLES, SHORT_POSE_DEG, TRAINED_OBJECTS, TrialTask,
+                                    object_entry, paper_plan, plan_tasks)
 
 if TYPE_CHECKING:
     from twin.control.demo import DemoConfig
@@ -74,6 +79,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--out", type=Path, default=Path("eval"))
     e.set_defaults(func=cmd_eval)
 
+    p = sub.add_parser("collect", help="run many trials (processes or Ray) into trial files, resumably",
+                       description="Run trials into OUT (one HDF5 file each). Re-running the same command "
+                                   "resumes: finished files are verified and skipped.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (trial files, collect.toml, report)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's 240-trial plan (4 objects x 60; long ones at 45/90/135 deg)")
+    p.add_argument("--objects", nargs="+", metavar="NAME|FILE.toml",
+                   help="shipped objects (e.g. corrugated_box sponge) or object files (objects/*.toml format)")
+    p.add_argument("--orientations", nargs="+", type=ORIENTATION, metavar="DEG", default=None,
+                   help="initial object orientations, 0..180 deg (default 90)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--seeds", type=number_in(int, 1), metavar="N",
+                   help="seeds 0..N-1 per object x orientation, N >= 1 (default 1)")
+    g.add_argument("--seed-list", nargs="+", type=number_in(int, 0), metavar="S", help="explicit seeds, >= 0")
+    p.add_argument("--controller", default="demo", help="controller name passed to the runner (default demo)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="runner option (value parsed as JSON if possible), repeatable; part of the file name")
+    p.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
+                   help="demonstrator settings (DemoConfig fields) for --controller demo")
+    p.add_argument("--workers", type=number_in(int, 0), default=1,
+                   help="local worker processes (default 1; 0 = in-process)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run on Ray: 'local' (private instance), 'auto', 'HOST:PORT' or 'ray://HOST:PORT'")
+    p.add_argument("--max-tasks-per-child", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--runner", default=None, help=argparse.SUPPRESS)  # advanced: module:function
+    p.set_defaults(func=run_collect)
 
 def _summary(trial, path: Path) -> str:
     import numpy as np
@@ -170,7 +204,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     ticks = args.ticks
     if args.backend == "sim":
-        from twin.control.tasks import run_sim_trial
+        from twin.orchestrate.tasks import run_sim_trial
         from twin.sim.config import SceneConfig
 
         obj = args.object or SceneConfig().object
@@ -185,7 +219,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from twin.backends import make_backend
         from twin.control.loop import run_episode
-        from twin.control.tasks import make_controller
+        from twin.orchestrate.tasks import make_controller
 
         src = args.trial or _latest_sim_trial()
         if args.backend == "replay":
@@ -235,21 +269,6 @@ def _latest_sim_trial() -> Path | None:
     return cands[-1] if cands else None
 
 
-TRAINED_OBJECTS = ("corrugated_box", "pet_bottle_bag", "stuffed_apple", "sponge")
-SHORT_OBJECT_YAW_DEG = 90.0  # short objects are trained and tested at one pose (as in twin collect --paper)
-_PAPER_YAWS = (45.0, 90.0, 135.0)
-# The paper's evaluation tables: ((object, orientations (deg) or None = the one pose), ...), trials per condition
-PAPER_TABLES: dict[str, tuple[tuple[tuple[str, tuple[float, ...] | None], ...], int]] = {
-    "II": ((("corrugated_box", _PAPER_YAWS), ("pet_bottle_bag", _PAPER_YAWS), ("stuffed_apple", None),
-            ("sponge", None)), 5),
-    "III": ((("corrugated_box", (45.0, 68.0, 90.0, 113.0, 135.0)),), 5),
-    "IV": ((("bottle_can", _PAPER_YAWS), ("long_sponge", _PAPER_YAWS), ("large_ball", None), ("stuffed_dice", None)),
-           4),
-    "V": ((("slipper", _PAPER_YAWS), ("cup", _PAPER_YAWS), ("stuffed_animal", _PAPER_YAWS),
-           ("duck_figure", _PAPER_YAWS)), 4),
-}
-
-
 def _replay_candidates(folder: Path) -> list:
     """The trial files under ``folder`` as open-loop replay candidates (their objects' kind and size)."""
     from twin.control.replay import ReplayCandidate
@@ -286,10 +305,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         plan = dict(conditions)
         args.seeds = args.seeds or per_condition
     objects = [object_arg(o, "--objects") for o in plan or args.objects or TRAINED_OBJECTS]
-    orientations = args.orientations or list(_PAPER_YAWS)
+    orientations = args.orientations or list(PAPER_ORIENTATIONS_DEG)
     args.seeds = args.seeds or 5
     from twin.control.evaluate import EvalRecord, success_table, table_markdown, write_tables
-    from twin.data.collect import TrialTask, collect, object_entry
+    from twin.orchestrate.collect import collect
     from twin.core.trial import read_meta
     from twin.sim.objects import load_object_spec
 
@@ -316,7 +335,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise UsageError("--objects", f"{obj!r} gives the label {label!r} twice (rename the file)")
         yaw_columns[label] = spec.long
         given = plan.get(obj)
-        orients = list(given) if given else (orientations if spec.long else [SHORT_OBJECT_YAW_DEG])
+        orients = list(given) if given else (orientations if spec.long else [SHORT_POSE_DEG])
         if given:
             yaw_columns[label] = True  # a table's orientations are columns, short objects' too (Table V)
         for o in orients:
@@ -361,3 +380,65 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"wrote {csv_path} and {md_path}")
     print(report.format())
     return 0
+
+
+def _parse_options(items: list[str]) -> dict:
+    out = {}
+    for it in items:
+        k, sep, v = it.partition("=")
+        if not sep or not k:
+            raise UsageError("--option", f"expected KEY=VALUE, got {it!r}")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def build_plan(args: argparse.Namespace):
+    options = _parse_options(args.option)
+    if args.demo_config:
+        from twin.config import config_to_dict
+
+        options["demo"] = config_to_dict(load_demo_config_arg(args.demo_config, args.controller, "collect"))
+    if args.paper:
+        if args.objects or args.orientations or args.seeds or args.seed_list:
+            raise UsageError("--paper", "fixes objects, orientations and seeds; drop those options")
+        return paper_plan(controller=args.controller, options=options)
+    if not args.objects:
+        raise UsageError("--objects", "give --objects NAME|FILE.toml ... or --paper")
+    from twin.sim.objects import is_object_path
+
+    # a bad object file: one error naming it and the field, before any trial runs
+    # (plain names are the runner's business: --runner may know others)
+    args.objects = [object_arg(o, "--objects") if is_object_path(o) else o for o in args.objects]
+    seeds = args.seed_list if args.seed_list else (args.seeds if args.seeds else 1)
+    return plan_tasks(args.objects, args.orientations or [90.0], seeds, controller=args.controller, options=options)
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    from twin.orchestrate.collect import DEFAULT_RUNNER, CollectError, collect
+
+    try:
+        tasks = build_plan(args)
+    except ValueError as exc:
+        print(f"twin collect: {exc}", file=sys.stderr)
+        return 2
+    if args.dry_run:
+        for t in tasks:
+            print(t.filename())
+        print(f"{len(tasks)} trials", file=sys.stderr)
+        return 0
+    config = {"argv": sys.argv[1:], "paper": bool(args.paper)}
+    try:
+        report = collect(tasks, args.out, runner=args.runner or DEFAULT_RUNNER, workers=args.workers,
+                         ray_address=args.ray, progress=not args.no_progress,
+                         max_tasks_per_child=args.max_tasks_per_child, config=config)
+    except CollectError as exc:
+        print(f"twin collect: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=1, default=str))
+    else:
+        print(report.format())
+    return 0 if report.ok else 1
