@@ -1,15 +1,13 @@
-"""C-level output control: point file descriptor 1 or 2 elsewhere for a while, and import PyBullet
-without its build banner.
+"""C-level output control: point file descriptor 1 or 2 elsewhere for a while, and let PyBullet be
+imported without its build banner.
 
 PyBullet (and its EGL plugin, and its loaders) write with C ``printf``/``fprintf``, past Python's
 ``sys.stdout``/``sys.stderr``; only redirecting the file descriptors silences or moves them.
 
 * :func:`redirect_fd` -- ``with redirect_fd(1, 2):`` sends C writes to stdout to stderr meanwhile
   (``twin render --json`` keeps stdout for its JSON); ``redirect_fd(2, os.devnull)`` drops them.
-* :func:`import_pybullet` -- ``import pybullet`` with the ``pybullet build time: ...`` banner
-  dropped, unless ``TWIN_VERBOSE=1``.
-* :func:`quiet_pybullet_import` -- the same for every later ``import pybullet`` of this process,
-  wherever it happens (a one-shot import hook; ``import twin`` installs it, so spawned worker
+* :func:`quiet_pybullet_import` -- every later ``import pybullet`` of this process drops the
+  ``pybullet build time: ...`` banner, unless ``TWIN_VERBOSE=1``, wherever it happens (a one-shot import hook; ``import twin`` installs it, so spawned worker
   processes are quiet too).
 """
 from __future__ import annotations
@@ -110,13 +108,3 @@ def quiet_pybullet_import() -> None:
     sys.meta_path.insert(0, _QuietPybulletFinder())
 
 
-def import_pybullet() -> ModuleType:
-    """``import pybullet``; its ``pybullet build time: ...`` banner (written by C at import) is dropped
-    unless ``TWIN_VERBOSE=1``. Later imports get the same module, silently."""
-    if "pybullet" in sys.modules or verbose():
-        import pybullet
-
-        return pybullet
-    with redirect_fd(1, os.devnull), redirect_fd(2, os.devnull):
-        import pybullet
-    return pybullet

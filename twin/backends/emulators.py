@@ -20,11 +20,13 @@ Usage::
 """
 from __future__ import annotations
 
+import argparse
 import asyncio
 import collections
 import json
 import math
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -585,9 +587,6 @@ def main(argv: list[str] | None = None) -> int:
     ``--interface udp_multicast --channel 239.74.163.2`` or ``--interface socketcan --channel vcan0``
     and the same two values in the backend's ``[can]`` table.
     """
-    import argparse
-    import sys
-
     ap = argparse.ArgumentParser(prog="python -m twin.backends.emulators", description=main.__doc__)
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default="239.74.163.2")

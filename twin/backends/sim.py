@@ -8,8 +8,13 @@ from typing import Any
 import numpy as np
 
 from twin.backends.base import HandBackend
+from twin.config import config_to_dict
 from twin.core.observation import Observation
 from twin.hand import HandSpec, load_hand
+from twin.sim.config import SceneConfig
+from twin.sim.world import World, WorldConfig
+from twin.tactile.sensor import SimTactileSensor
+from twin.tactile.transducer import load_transducer
 
 
 @dataclass
@@ -43,10 +48,6 @@ class SimBackend(HandBackend):
     domain = "sim"
 
     def __init__(self, config: SimBackendConfig | None = None, spec: HandSpec | None = None):
-        from twin.sim.world import World, WorldConfig
-        from twin.tactile.sensor import SimTactileSensor
-        from twin.tactile.transducer import load_transducer
-
         self.config = config or SimBackendConfig()
         self.config.validate()
         self.spec = spec or load_hand(variant=self.config.hand_variant)
@@ -62,8 +63,6 @@ class SimBackend(HandBackend):
 
     # -------------------------------------------------------------- HandBackend
     def reset(self, *, seed: int | None = None, scene: Any = None) -> Observation:
-        from twin.sim.config import SceneConfig
-
         if isinstance(scene, str):
             scene = SceneConfig(object=scene)
         self._seed = seed
@@ -130,6 +129,4 @@ class SimBackend(HandBackend):
 
 
 def _asdict(cfg) -> dict:
-    from twin.config import config_to_dict
-
     return config_to_dict(cfg)

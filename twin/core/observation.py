@@ -6,14 +6,18 @@ Controllers, the evaluator and the renderer read these typed records only; a bac
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from twin.core.constants import N_JOINTS, N_TAXELS
 
-if TYPE_CHECKING:  # type hints only: the hand spec sits one layer above the contracts
-    from twin.hand import HandSpec
+
+class TokenViewer(Protocol):
+    """What ``Observation.build`` needs of the hand (``twin.hand.HandSpec`` is one)."""
+
+    def token_view(self, counts: np.ndarray) -> np.ndarray:
+        """(..., 368, 3) counts -> (..., 19, 48) tokens."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +70,7 @@ class Observation:
     privileged: PrivilegedState | None = None
 
     @classmethod
-    def build(cls, spec: HandSpec, time_s: float, joint_pos_rad, joint_vel_rad_s, tactile_counts,
+    def build(cls, spec: TokenViewer, time_s: float, joint_pos_rad, joint_vel_rad_s, tactile_counts,
               privileged: PrivilegedState | None = None) -> "Observation":
         q = np.asarray(joint_pos_rad, dtype=np.float64).reshape(N_JOINTS)
         dq = np.asarray(joint_vel_rad_s, dtype=np.float64).reshape(N_JOINTS)

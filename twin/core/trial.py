@@ -37,17 +37,19 @@ name (and never damages a previous file of that name).
 from __future__ import annotations
 
 import datetime as _dt
+import io
 import json
 import os
-import io
 import secrets
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
+from twin import __version__
 from twin.core.constants import N_JOINTS, N_TAXELS
 
 SCHEMA = "twin.trial"
@@ -192,10 +194,6 @@ def _finite(source: str, name: str, a: np.ndarray) -> None:
 
 def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) -> Path:
     """Validate and write ``trial`` to ``path`` atomically (temporary name, fsync, then rename)."""
-    import h5py
-
-    from twin import __version__
-
     path = Path(path)
     trial.validate(str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -284,8 +282,6 @@ def _attrs_crc(attrs: Any) -> int:
 
 def _seal(p: Path) -> None:
     """Write the size + CRC32 seal (and the root attributes' CRC32) into the user block of a closed file."""
-    import h5py
-
     with h5py.File(p, "r") as f:
         attrs_crc = int(f.attrs[ATTRS_CRC])
     with open(p, "r+b") as fh:
@@ -468,8 +464,6 @@ def _open(path: Path, verify: bool = True):
     Always checks the user block (seal) and the HDF5 signature; with ``verify`` the whole file is
     read and checked against the seal first.
     """
-    import h5py
-
     src = str(path)
     if not path.is_file():
         raise TrialError(f"{src}: no such trial file (field 'path': missing or not a regular file)")

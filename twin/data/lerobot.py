@@ -43,9 +43,12 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+from tqdm import tqdm
 
-from twin.data.dataset import find_trials
+from twin import __version__
 from twin.core.trial import N_JOINTS, N_TAXELS, Trial, read_trial
+from twin.data.dataset import find_trials
+from twin.hand import load_hand
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -78,8 +81,6 @@ def _features(tactile: str) -> dict[str, _Feature]:
     if tactile == "raw":
         tac = _Feature("float32", (N_TAXELS * 3,), [f"taxel_{i:03d}_{a}" for i in range(N_TAXELS) for a in "xyz"])
     else:
-        from twin.hand import load_hand
-
         spec = load_hand()
         names = [f"{n}_{k:02d}" for n in spec.tokens.names for k in range(48)]
         tac = _Feature("float32", (len(names),), names)
@@ -212,15 +213,11 @@ def export_lerobot(sources: str | os.PathLike | Iterable[str | os.PathLike], out
         raise ExportError(f"no trial files in {sources}")
     spec = None
     if tactile == "tokens":
-        from twin.hand import load_hand
-
         spec = load_hand()
     feats = _features(tactile)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        from tqdm import tqdm
-
         it = tqdm(paths, desc="export", unit="trial", file=sys.stderr, disable=not progress)
         fps: float | None = None
         fps_src = ""
@@ -304,7 +301,6 @@ def export_lerobot(sources: str | os.PathLike | Iterable[str | os.PathLike], out
             "features": {k: f.info() for k, f in feats.items()},
         }
         _write_json(tmp / "meta" / "info.json", info)
-        from twin import __version__
 
         _write_json(tmp / "meta" / "twin.json", {
             "twin_version": __version__, "tactile": tactile,

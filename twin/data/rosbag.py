@@ -38,8 +38,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from twin.config import save_config
 from twin.core.trial import N_JOINTS, N_TAXELS, Trial, TrialMeta, write_trial
+from twin.hand import load_hand
 
 # --- xela message definitions (xela_server_ros v1.7.6 msg/*.msg; xela_server_ros2 is identical) -------------
 XELA_SERVER_MSGS: dict[str, str] = {
@@ -360,8 +363,6 @@ def convert_rosbag(path: str | Path, config: RosbagImportConfig | None = None, *
         raise RosbagImportError(f"rosbag import config: {exc}") from exc
     bag = Path(path)
     if joint_names is None:
-        from twin.hand import load_hand
-
         joint_names = load_hand().joint_names
     joint_names = list(joint_names)
     if len(joint_names) != N_JOINTS:
@@ -515,8 +516,6 @@ def import_rosbags(bags: Iterable[str | Path], out_dir: str | Path, config: Rosb
 
     Refuses to replace existing trial files unless ``overwrite``; checks every bag's output name first.
     """
-    from twin.config import save_config
-
     cfg = config or RosbagImportConfig()
     bags = [Path(b) for b in bags]
     if not bags:
@@ -538,8 +537,6 @@ def import_rosbags(bags: Iterable[str | Path], out_dir: str | Path, config: Rosb
     written = []
     it: Iterable[Path] = bags
     if progress and len(bags) > 1:
-        from tqdm import tqdm
-
         it = tqdm(bags, desc="import", unit="bag", file=sys.stderr)
     for b in it:
         trial = convert_rosbag(b, cfg)

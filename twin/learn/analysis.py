@@ -17,7 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from twin.core.trial import read_trial
+from twin.data.dataset import find_trials
+from twin.hand import load_hand
 from twin.learn.checkpoint import load_trained
 from twin.learn.data import TrialSequence, collate, sequence_from_trial
 
@@ -67,12 +71,6 @@ def analyze(checkpoint: str | os.PathLike, trials: list[str | os.PathLike], out_
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from tqdm import tqdm
-
-    from twin.core.trial import read_trial
-    from twin.hand import load_hand
-    from twin.data.dataset import find_trials
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     spec = load_hand()

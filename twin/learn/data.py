@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from twin.core.trial import Trial, read_trial
+from twin.data.dataset import TrialIndex, find_trials
 
 
 @dataclass
@@ -68,8 +70,6 @@ def find_trial_files(path: str | Path) -> list[Path]:
     Thin wrapper of ``twin.data.dataset.find_trials`` (the one way to find trials) that returns []
     instead of raising when nothing matches, so callers can name the config field.
     """
-    from twin.data.dataset import find_trials
-
     try:
         return find_trials(path)
     except FileNotFoundError:
@@ -78,8 +78,6 @@ def find_trial_files(path: str | Path) -> list[Path]:
 
 def drop_failures(paths: Sequence[Path]) -> tuple[list[Path], int]:
     """The trials of ``paths`` that were not evaluated as failed, and how many were dropped."""
-    from twin.data.dataset import TrialIndex
-
     index = TrialIndex.build(list(paths), verify=False)
     kept = index.filter(where=lambda r: r.success is not False).paths
     return kept, len(index) - len(kept)
@@ -88,8 +86,6 @@ def drop_failures(paths: Sequence[Path]) -> tuple[list[Path], int]:
 def split_train_val(paths: Sequence[Path], val_fraction: float, seed: int) -> tuple[list[Path], list[Path]]:
     """Deterministic split of one source's trials by ``twin.data.dataset.TrialIndex.split``
     (stratified by domain x object x orientation; a single-trial stratum stays in train)."""
-    from twin.data.dataset import TrialIndex
-
     train, val = TrialIndex.build(list(paths)).split(val_fraction, seed=seed)
     return train.paths, val.paths
 
@@ -221,8 +217,6 @@ class MixedDataset:
 
 def load_mixed(cfg: DataConfig, spec, progress: bool = True) -> MixedDataset:
     """Find, split and read every source's trials (weight-0 sources: validation part only is read)."""
-    from tqdm import tqdm
-
     if not cfg.sources:
         raise ValueError("data.sources: no sources configured")
     plan = []

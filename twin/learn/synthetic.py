@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.core.trial import Trial, TrialMeta, write_trial
+from twin.hand import load_hand
 
 OBJECTS = ("box", "petbottle_bag", "apple", "sponge")
 FINGER_JOINTS = {"index": slice(0, 4), "middle": slice(4, 8), "ring": slice(8, 12), "thumb": slice(12, 16)}
@@ -83,8 +84,6 @@ def write_synthetic_set(spec, out_dir: str | Path, *, n: int = 8, n_ticks: int =
 
 
 def main(argv: list[str] | None = None) -> int:
-    from twin.hand import load_hand
-
     ap = argparse.ArgumentParser(prog="python -m twin.learn.synthetic", description=__doc__.splitlines()[0])
     ap.add_argument("out_dir")
     ap.add_argument("--n", type=int, default=8, help="trials per domain")

@@ -24,8 +24,13 @@ from typing import Iterator
 
 import numpy as np
 
+from twin.core.trial import Trial, read_trial
+from twin.hand import load_hand
+from twin.hand.spec import VARIANT_FILES
 from twin.render.config import RenderConfig
+from twin.render.frames import FrameRenderer
 from twin.render.video import Mp4Writer
+from twin.stdio import redirect_fd
 
 
 @dataclass
@@ -50,8 +55,6 @@ class RenderReport:
 
 
 def _as_trial(trial_or_path):
-    from twin.core.trial import Trial, read_trial
-
     if isinstance(trial_or_path, Trial):
         trial_or_path.validate(str(trial_or_path.path or "trial"))
         return trial_or_path
@@ -59,9 +62,6 @@ def _as_trial(trial_or_path):
 
 
 def _hand_for(trial):
-    from twin.hand import load_hand
-    from twin.hand.spec import VARIANT_FILES
-
     variant = trial.meta.hand_variant
     if variant in VARIANT_FILES:
         return load_hand(variant=variant), None
@@ -74,9 +74,6 @@ _WORKER: dict = {}
 
 def _worker_init(trial, config: RenderConfig) -> None:
     import warnings as _w
-
-    from twin.render.frames import FrameRenderer
-    from twin.stdio import redirect_fd
 
     # a worker has nothing to say on stdout: C-level output (pybullet, EGL) goes to stderr for its lifetime
     _WORKER["stdout"] = redirect = redirect_fd(1, 2)  # kept referenced: held until the worker exits
@@ -104,8 +101,6 @@ def iter_frames(trial_or_path, config: RenderConfig | None = None, *, info: dict
 
     ``info`` (optional dict) is filled with renderer, object_kind, hand_pose_source and warnings.
     """
-    from twin.render.frames import FrameRenderer
-
     cfg = config or RenderConfig()
     cfg.validate()
     trial = _as_trial(trial_or_path)

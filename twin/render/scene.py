@@ -24,13 +24,14 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
+import pybullet as p
 
 from twin.core.pose import quat_to_matrix
 from twin.render.config import CameraConfig
 from twin.sim.config import WorldConfig
 from twin.sim.objects import load_object_spec, object_file
 from twin.sim.world import base_frame_pose, hand_mount
-from twin.stdio import import_pybullet, redirect_fd
+from twin.stdio import redirect_fd
 
 # hand_mount(WorldConfig()): palm down (palm +x = world -z, fingers along +x), pitched 5 deg
 DEFAULT_HAND_POS_M = (0.03792990985, 0.0, 0.119750319955)
@@ -157,7 +158,6 @@ class Scene:
     """The hand (+ table + object) of one trial in its own DIRECT client; ``set_tick`` then ``render``."""
 
     def __init__(self, trial, hand, *, egl: bool = False, shadows: bool = True) -> None:
-        p = import_pybullet()
         self.p = p
         self.trial = trial
         self.hand = hand

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from twin.sim.config import SceneConfig, WorldConfig
+from twin.sim.world import World
 
 
 @dataclass(frozen=True)
@@ -26,8 +27,6 @@ class DeterminismReport:
 def rollout(scene: SceneConfig, seed: int, commands: np.ndarray, config: WorldConfig | None = None,
             world=None) -> np.ndarray:
     """(K, D) float64 state trajectory (``World.state_vector`` after each control tick) for commands (K, 16) rad."""
-    from twin.sim.world import World
-
     own = world is None
     w = world or World(config)
     try:
@@ -56,8 +55,6 @@ def check_determinism(scene: SceneConfig, seed: int, commands: np.ndarray, confi
         a = rollout(scene, seed, commands, config)
         b = rollout(scene, seed, commands, config)
     else:
-        from twin.sim.world import World
-
         with World(config) as w:
             a = rollout(scene, seed, commands, world=w)
             b = rollout(scene, seed, commands, world=w)

@@ -34,6 +34,7 @@ import numpy as np
 
 from twin.assets import asset_dir
 from twin.config import ConfigError, load_config
+from twin.sim.softmesh import make_tet_mesh
 
 SHAPES = ("box", "cylinder", "sphere", "ellipsoid", "compound")
 PART_SHAPES = ("box", "cylinder", "sphere", "ellipsoid")
@@ -204,8 +205,6 @@ class ObjectSpec:
 
 @lru_cache(maxsize=32)
 def _tet_mesh_cached(shape: str, size, grid, axis: str):
-    from twin.sim.softmesh import make_tet_mesh
-
     kind = "ellipsoid" if shape == "sphere" else shape
     if shape == "cylinder" and axis != "x":
         raise ValueError("soft cylinders must have axis = 'x'")

@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.assets import asset_dir
 from twin.config import atomic_write_text, config_to_dict, dumps_toml, load_config
+from twin.core.trial import read_trial
 from twin.hand.spec import N_TAXELS
 from twin.tactile.transducer import (
     DEFAULT_CONFIG,
@@ -84,8 +86,6 @@ def _frames_from_json(path: Path) -> tuple[list[np.ndarray], list[np.ndarray | N
 
 def load_recording(sources: list[str | os.PathLike]) -> Recording:
     """Read xela JSON frames / JSON-lines recordings / trial files (files, directories or globs)."""
-    from twin.core.trial import read_trial
-
     paths: list[Path] = []
     for s in sources:
         p = Path(s)
@@ -159,8 +159,6 @@ def calibrate(name: str, rest: list[str | os.PathLike], out_dir: str | os.PathLi
               loaded: list[str | os.PathLike] | None = None,
               base: str | os.PathLike | None = None) -> CalibrationReport:
     """Fit a transducer from real recordings; writes ``<out>/<name>.toml`` and its CSV files (atomic)."""
-    from twin.assets import asset_dir
-
     if not name or any(c in name for c in "/\\ "):
         raise CalibrationError(f"calibration name {name!r} must be a plain file stem")
     out = Path(out_dir)
