@@ -1,0 +1,56 @@
+"""The same seeds give the same trial files: `twin run --backend sim` against recorded fingerprints.
+
+Each case runs the README's main command on a short episode (a rigid and a soft object, seed 0,
+the scripted demonstrator) and compares ``tools/trial_fingerprint.py`` of the trial file with the
+SHA-256 recorded for it: every array but the host clock, every attribute but the creation time and
+the version (see that script). A change that moves one bit of physics, tactile emulation,
+demonstrator or file content fails here; if the change is meant to alter behaviour, record the new
+fingerprints (``python tools/trial_fingerprint.py TRIAL.h5``) and say why in the commit.
+
+Floating point can differ between CPUs and library builds, so the fingerprints hold for the
+platform they were recorded on (``PLATFORM``); elsewhere the test is skipped, naming the difference.
+"""
+from __future__ import annotations
+
+import importlib.metadata
+import importlib.util
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+# (numpy, pybullet, machine, python) of the recording
+PLATFORM = ("2.4.6", "3.2.7", "x86_64", "3.11")
+CASES = {
+    "corrugated_box": (["--ticks", "200"],
+                       "409486ab26f125d131c313bb26f070dc540b538d9cecd857eef43aeebc19b4c5"),
+    "sponge": (["--ticks", "100", "--no-eval"],
+               "6e3e086f4b78cb91ec9a1eb6f4c9b63a9b2a8e2d5a7acc6d43248c082ad745c3"),
+}
+
+
+def _fingerprint(path: Path) -> str:
+    spec = importlib.util.spec_from_file_location("trial_fingerprint", TOOLS / "trial_fingerprint.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.fingerprint(path)
+
+
+def _platform() -> tuple[str, ...]:
+    return (np.__version__, importlib.metadata.version("pybullet"), platform.machine(),
+            f"{sys.version_info[0]}.{sys.version_info[1]}")
+
+
+@pytest.mark.parametrize("obj", sorted(CASES))
+def test_a_sim_trial_is_bit_identical_to_its_recording(obj, tmp_path, twin_cli):
+    if _platform() != PLATFORM:
+        pytest.skip(f"fingerprints recorded with (numpy, pybullet, machine, python) = {PLATFORM}, "
+                    f"this is {_platform()}")
+    extra, expected = CASES[obj]
+    out = tmp_path / f"{obj}.h5"
+    twin_cli("run", "--backend", "sim", "--object", obj, "--seed", "0", *extra, "--out", str(out), cwd=tmp_path)
+    assert _fingerprint(out) == expected
