@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from twin.config import load_config, save_config
-from twin.control.demo import FINGERS, TICK_S, DemoConfig, ScriptedDemonstrator, object_yaw_deg
+from twin.control.demo import HOOK_FINGERS, TICK_S, DemoConfig, ScriptedDemonstrator, object_yaw_deg
 from twin.control.evaluate import axis_error_deg, object_palm_distance_m
 from twin.orchestrate.tasks import evaluate_sim_trial, run_sim_trial
 
@@ -209,7 +209,7 @@ def test_a_short_object_is_squeezed_level():
     for lift in (0.0, 0.01):
         with _demo_episode("sponge", None, 4, 630, short_finger_lift_m=lift) as (b, ctrl, ep):
             q = np.asarray(b.observe().joint_pos_rad)
-            tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in FINGERS) - ctrl.table_z
+            tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in HOOK_FINGERS) - ctrl.table_z
             ok[lift] = evaluate_sim_trial(b, ep.trial, "sponge")["success"]
     assert DemoConfig().short_finger_lift_m == 0.0
     assert tip_z[0.0] < 0.04 < 0.045 < tip_z[0.01], tip_z

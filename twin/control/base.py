@@ -15,6 +15,10 @@ class Controller(Protocol):
     ``reset()`` is called once before the first tick of an episode (``info`` carries the
     backend's metadata: object, orientation, seed... when known); ``act(obs)`` returns the
     (16,) leader joint targets in rad for the next tick.
+
+    Two optional attributes end up in the trial file (``meta.extra``): ``config``, a dataclass of
+    the controller's settings (``controller_config``), and ``log``, a list of its decisions as
+    ``(tick, phase, note)`` (``controller_log``).
     """
 
     name: str

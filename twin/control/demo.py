@@ -62,6 +62,7 @@ import math
 import xml.etree.ElementTree as ET
 from collections import deque
 from dataclasses import dataclass
+from enum import Enum
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,17 @@ from twin.core.pose import quat_to_matrix
 from twin.hand.kinematics import TIP_LINKS, kinematics
 from twin.hand.spec import FINGER_JOINTS, HandSpec
 
-FINGERS = ("index", "middle", "ring")
+class Phase(str, Enum):
+    """The demonstrator's phases, in order (a short object goes from touch straight to drag)."""
+
+    TOUCH = "touch"
+    ALIGN = "align"
+    DRAG = "drag"
+    GRASP = "grasp"
+    HOLD = "hold"
+
+
+HOOK_FINGERS = ("index", "middle", "ring")  # the fingers that hook and pull; the thumb is the backstop
 TICK_S = 0.05  # the demonstrator's tick (20 Hz); its timings are counted in these
 THUMB_IK_SEEDS = ((1.0, 0.6, 0.8, 0.8), (1.3, 0.3, 0.5, 0.5))  # swung-in thumb poses (rad) that seed its IK
 
@@ -286,7 +297,8 @@ class ScriptedDemonstrator:
     def reset(self, info: dict[str, Any] | None = None) -> None:
         self.info = dict(info or {})
         self.tick = 0
-        self.phase = "touch"
+        self.phase = Phase.TOUCH
+        self._deadline_checked = False
         self.segments: list[_Segment] = []
         self.align_pulls = 0
         self.drag_pulls_done = 0
@@ -446,7 +458,7 @@ class ScriptedDemonstrator:
     def _straight(self, q: np.ndarray) -> np.ndarray:
         """Fingers straight and slightly raised (above every object), thumb where it is."""
         r = np.array(q, dtype=np.float64)
-        for f in FINGERS:
+        for f in HOOK_FINGERS:
             i = FINGER_JOINTS[f]
             r[list(i)] = [0.0, -0.15, 0.0, 0.0]
         return self.spec.clip_joints(r)
@@ -472,96 +484,131 @@ class ScriptedDemonstrator:
         return int(round(n * (self.config.soft_time_scale if self.soft else 1.0)))
 
     def _note(self, t: int, note: str) -> None:
-        self.log.append((t, self.phase, note))
+        self.log.append((t, self.phase.value, note))
 
     def _plan(self, t: int, q: np.ndarray, obs: Observation) -> None:
-        c = self.config
+        """Plan the next segments at tick ``t``: the current phase's step plans them, or it hands over to
+        the next phase, whose step then runs in the same tick."""
         last = self.segments[-1].q1 if self.segments else q
-        if self.phase == "touch":
-            if not self.segments and c.near_end_stop_first and self.long and self._near_end_on_thumb_side():
-                # the near end lies on the thumb's side: the thumb takes its place behind it before the
-                # touch, while the object still lies where it was put (the touch draws it toward the palm)
-                self._plan_thumb_stop(t, q, near_end=True)
-                return
-            if not self._touch_planned:
-                self._touch_planned = True
-                rest = self._rest_with_thumb(last)
-                t = self._add(t, c.touch_start_tick, last, rest, "settle", lead=1.0)
-                qt = rest.copy()
-                for f in FINGERS:  # lower the (almost straight) fingers about their base joints
-                    qt[list(FINGER_JOINTS[f][1:])] = c.touch_finger_rad
-                t = self._add(t, c.touch_lower_ticks, rest, qt, "touch", lead=c.touch_lead_rad)
-                t = self._add(t, c.touch_hold_ticks, qt, qt, "touch-hold", lead=c.touch_lead_rad)
-                self._add(t, c.touch_lift_ticks, qt, rest, "lift", lead=1.0)
-                return
-            self.phase = "align" if self.long else "drag"
-            self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
-        if self.phase == "align" and self._stop is None:
+        self._deadline_checked = False
+        while not self._PHASE_STEPS[self.phase](self, t, last):
+            pass
+
+    def _check_deadline(self, t: int) -> None:
+        """Past ``grasp_deadline_tick`` the next pull is the final one (checked once per planning tick)."""
+        if self._deadline_checked:
+            return
+        self._deadline_checked = True
+        c = self.config
+        if t >= c.grasp_deadline_tick and self.phase in (Phase.ALIGN, Phase.DRAG) and not self._final_pull_planned:
+            self._note(t, "grasp deadline: final hooking pull")
+            self.drag_pulls_done = max(self.drag_pulls_done, c.drag_pulls - 1)
+            self.phase = Phase.DRAG
+
+    def _step_touch(self, t: int, last: np.ndarray) -> bool:
+        """Touch: lower the straight fingers onto the object and lift them (the human feels where it is)."""
+        c = self.config
+        if not self.segments and c.near_end_stop_first and self.long and self._near_end_on_thumb_side():
+            # the near end lies on the thumb's side: the thumb takes its place behind it before the
+            # touch, while the object still lies where it was put (the touch draws it toward the palm)
+            self._plan_thumb_stop(t, last, near_end=True)
+            return True
+        if not self._touch_planned:
+            self._touch_planned = True
+            rest = self._rest_with_thumb(last)
+            t = self._add(t, c.touch_start_tick, last, rest, "settle", lead=1.0)
+            qt = rest.copy()
+            for f in HOOK_FINGERS:  # lower the (almost straight) fingers about their base joints
+                qt[list(FINGER_JOINTS[f][1:])] = c.touch_finger_rad
+            t = self._add(t, c.touch_lower_ticks, rest, qt, "touch", lead=c.touch_lead_rad)
+            t = self._add(t, c.touch_hold_ticks, qt, qt, "touch-hold", lead=c.touch_lead_rad)
+            self._add(t, c.touch_lift_ticks, qt, rest, "lift", lead=1.0)
+            return True
+        self.phase = Phase.ALIGN if self.long else Phase.DRAG
+        self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
+        return False
+
+    def _step_align(self, t: int, last: np.ndarray) -> bool:
+        """Align (long objects): far-end pulls turn the object toward the palm axis, the thumb as a pivot."""
+        c = self.config
+        if self._stop is None:
             err = self.yaw - 90.0
             if abs(err) <= c.thumb_in_deg or self.align_pulls >= c.max_align_pulls:
                 self._plan_thumb_stop(t, last)
-                return
+                return True
             if self.align_pulls == 0 and self._near_end_on_thumb_side():
                 # the near end lies on the thumb's (+y) side: the thumb waits behind it from the start, so
                 # the far-end pulls turn the object about that end and cannot sweep it under the palm
                 self._plan_thumb_stop(t, last, near_end=True)
-                return
-        if t >= c.grasp_deadline_tick and self.phase in ("align", "drag") and not self._final_pull_planned:
-            self._note(t, "grasp deadline: final hooking pull")
-            self.drag_pulls_done = max(self.drag_pulls_done, c.drag_pulls - 1)
-            self.phase = "drag"
-        if self.phase == "align":
-            if abs(self.yaw - 90.0) <= c.align_tol_deg or self.align_pulls >= c.max_align_pulls:
-                self._note(t, f"aligned at yaw {self.yaw:.1f}° after {self.align_pulls} pulls")
-                self.phase = "drag"
-            else:
-                if self._push_due:
-                    self._push_due = False
-                    if self._plan_thumb_push(t, last):
-                        return
-                if self._plan_align_pull(t, last):
-                    self.align_pulls += 1
-                    self._push_due = c.thumb_push_m > 0
-                    return
-                self._note(t, "no finger reaches behind the far face; dragging")
-                self.phase = "drag"
-        if self.phase == "drag" and self.soft and self._wait_to_settle(t, last):
-            return
-        if self.phase == "drag":
-            if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
-                self._plan_thumb_stop(t, last)
-                return
-            if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m \
-                    and t < c.grasp_deadline_tick:
-                # it waited behind the near end while the object turned: move it to the centre line for the
-                # pinch, if it reaches behind the near face there (else it would land on the object). Not past
-                # the deadline: the move would put off the final pull, and the pinch, to the end of the trial
-                self._recentred = True
-                spot = self._thumb_spot(last)
-                p, near, res = spot
-                if res <= c.max_reach_error_m and p[0] <= near - c.thumb_gap_m + 0.003:
-                    self._plan_thumb_stop(t, last, low=True, spot=spot)
-                    return
-                self._note(t, "the thumb does not reach behind the near face on the centre line; it stays")
-            # the final (hooking) pull starts by the grasp deadline: if the next one could not, this one is final
-            next_start = t + self._ticks(c.reach_ticks + c.lower_ticks + c.drag_ticks + c.release_ticks)
-            final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop() or next_start > c.grasp_deadline_tick
-            if final and not self._pushed_out and self._plan_push_out(t, last):
-                return
-            if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, FINGERS, final=final):
-                self.drag_pulls_done += 1
-                self._final_pull_planned = final
-                if final:
-                    self.phase = "grasp"
-                return
-            self.phase = "grasp"
-        if self.phase == "grasp":
-            self._plan_grasp(t, last)
-            self.phase = "hold"
-            return
-        # hold: keep the last segment (squeeze) forever
+                return True
+        self._check_deadline(t)
+        if self.phase != Phase.ALIGN:
+            return False
+        if abs(self.yaw - 90.0) <= c.align_tol_deg or self.align_pulls >= c.max_align_pulls:
+            self._note(t, f"aligned at yaw {self.yaw:.1f}° after {self.align_pulls} pulls")
+            self.phase = Phase.DRAG
+            return False
+        if self._push_due:
+            self._push_due = False
+            if self._plan_thumb_push(t, last):
+                return True
+        if self._plan_align_pull(t, last):
+            self.align_pulls += 1
+            self._push_due = c.thumb_push_m > 0
+            return True
+        self._note(t, "no finger reaches behind the far face; dragging")
+        self.phase = Phase.DRAG
+        return False
+
+    def _step_drag(self, t: int, last: np.ndarray) -> bool:
+        """Drag: the thumb waits behind the near face; hooked pulls draw the object against it."""
+        c = self.config
+        self._check_deadline(t)
+        if self.soft and self._wait_to_settle(t, last):
+            return True
+        if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
+            self._plan_thumb_stop(t, last)
+            return True
+        if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m \
+                and t < c.grasp_deadline_tick:
+            # it waited behind the near end while the object turned: move it to the centre line for the
+            # pinch, if it reaches behind the near face there (else it would land on the object). Not past
+            # the deadline: the move would put off the final pull, and the pinch, to the end of the trial
+            self._recentred = True
+            spot = self._thumb_spot(last)
+            p, near, res = spot
+            if res <= c.max_reach_error_m and p[0] <= near - c.thumb_gap_m + 0.003:
+                self._plan_thumb_stop(t, last, low=True, spot=spot)
+                return True
+            self._note(t, "the thumb does not reach behind the near face on the centre line; it stays")
+        # the final (hooking) pull starts by the grasp deadline: if the next one could not, this one is final
+        next_start = t + self._ticks(c.reach_ticks + c.lower_ticks + c.drag_ticks + c.release_ticks)
+        final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop() or next_start > c.grasp_deadline_tick
+        if final and not self._pushed_out and self._plan_push_out(t, last):
+            return True
+        if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, HOOK_FINGERS, final=final):
+            self.drag_pulls_done += 1
+            self._final_pull_planned = final
+            if final:
+                self.phase = Phase.GRASP
+            return True
+        self.phase = Phase.GRASP
+        return False
+
+    def _step_grasp(self, t: int, last: np.ndarray) -> bool:
+        """Grasp: pinch the object between the hooked fingers (far face) and the thumb (near face)."""
+        self._plan_grasp(t, last)
+        self.phase = Phase.HOLD
+        return True
+
+    def _step_hold(self, t: int, last: np.ndarray) -> bool:
+        """Hold: keep the last segment (the squeeze) to the end of the trial."""
         s = self.segments[-1]
         self.segments.append(_Segment(t, t + 10_000, s.q1, s.q1, s.lead_rad, "hold", s.squeeze))
+        return True
+
+    _PHASE_STEPS = {Phase.TOUCH: _step_touch, Phase.ALIGN: _step_align, Phase.DRAG: _step_drag,
+                    Phase.GRASP: _step_grasp, Phase.HOLD: _step_hold}
 
     def _plan_push_out(self, t: int, q: np.ndarray) -> bool:
         """Before the final pull: if the object's centre lies nearer the wrist than
@@ -718,7 +765,7 @@ class ScriptedDemonstrator:
         to ``pref``; ``e``, ``n``: ``_axes()``."""
         c = self.config
         best = None
-        for f in (pref,) + tuple(x for x in FINGERS if x != pref):
+        for f in (pref,) + tuple(x for x in HOOK_FINGERS if x != pref):
             for frac in np.linspace(0.95, 0.25, 8):
                 contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
                 hook = contact + n * c.hook_clearance_m
@@ -943,11 +990,11 @@ class ScriptedDemonstrator:
         """Per-finger squeeze scale in [0, 1] so that the hooked fingers' pull (-x, on the far face) acts on
         the thumb's line y: unbalanced, the pinch is a couple that turns a long object in the hand.
         Fingers whose tips are not down at the object (above its top) get 1 (they touch nothing)."""
-        w = {f: 1.0 for f in FINGERS}
+        w = {f: 1.0 for f in HOOK_FINGERS}
         if self._stop is None or not self.long or not self.config.squeeze_balance:
             return w
         y_t = float(self._stop[1])
-        tips = {f: self.tip_world(q, f) for f in FINGERS}
+        tips = {f: self.tip_world(q, f) for f in HOOK_FINGERS}
         top = self._top_z()
         ys = {f: float(p[1]) for f, p in tips.items() if p[2] < top}
         for _ in range(2 * len(ys)):
@@ -982,7 +1029,7 @@ class ScriptedDemonstrator:
         off = abs(float(self.obj_pose[1]) - float(self._stop[1])) if self._stop is not None else 0.0
         squeeze_m = c.off_centre_squeeze_m if self.soft and self.long and off > c.off_centre_m else c.finger_squeeze_m
         lift_m = c.finger_lift_m if self.long else c.short_finger_lift_m
-        for f in FINGERS:  # overshoot of each hooked tip toward the palm (and up, on a long object)
+        for f in HOOK_FINGERS:  # overshoot of each hooked tip toward the palm (and up, on a long object)
             tip = self.tip_world(q, f)
             qf, _ = self.ik(f, tip + w[f] * np.array([-squeeze_m, 0.0, lift_m]), q)
             idx = list(FINGER_JOINTS[f])
@@ -992,7 +1039,7 @@ class ScriptedDemonstrator:
             sq[12:16] = q_in[12:16] - q[12:16]
         self._note(t, f"pinch at yaw {self.yaw:.1f}°, object ({self.obj_pose[0]:.3f}, {self.obj_pose[1]:.3f}) m, "
                       f"{off:.3f} m off the thumb's line, finger overshoot {1e3 * squeeze_m:.0f} mm, squeeze "
-                      + ", ".join(f"{f} {w[f]:.2f}" for f in FINGERS) + ", "
+                      + ", ".join(f"{f} {w[f]:.2f}" for f in HOOK_FINGERS) + ", "
                       f"near face {float(self._footprint()[:, 0].min()):.3f} m")
         t = self._add(t, self._ticks(c.squeeze_ticks), q, q, "squeeze", squeeze=sq)
         self._add(t, 10_000, q, q, "hold", squeeze=sq)
