@@ -9,6 +9,10 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# Subprocesses of the tests (`python -m twin ...` in a temporary folder, spawned workers) import the
+# twin of this checkout, whichever twin the interpreter has installed.
+os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
+                                                         if p and p != str(REPO)])
 
 # Time in the tests. The joints' motion is checked on the emulated hand's own clock
 # (``AllegroEmulator(lockstep=True)``: it waits for each PD reply), so those checks do not depend on

@@ -5,12 +5,16 @@ import os
 from pathlib import Path
 
 from twin.backends.base import Contact, HandBackend, Observation, PrivilegedState
+from twin.config import load_config
 
 __all__ = ["Contact", "HandBackend", "Observation", "PrivilegedState", "make_backend"]
 
 
 def make_backend(name: str, **kwargs) -> HandBackend:
-    """``sim`` (SimBackendConfig fields as kwargs), ``replay`` (trial=PATH), ``real`` (config=RealConfig|PATH)."""
+    """``sim`` (SimBackendConfig fields as kwargs), ``replay`` (trial=PATH), ``real`` (config=RealConfig|PATH).
+
+    Each backend is imported when it is made: the sim loads PyBullet, the real hand python-can and
+    websockets, and importing the interface loads neither."""
     if name == "sim":
         from twin.backends.sim import SimBackend, SimBackendConfig
 
@@ -23,7 +27,6 @@ def make_backend(name: str, **kwargs) -> HandBackend:
         return ReplayBackend(kwargs["trial"], kwargs.get("spec"))
     if name == "real":
         from twin.backends.real import RealBackend, RealConfig
-        from twin.config import load_config
 
         cfg = kwargs.get("config")
         if cfg is None or isinstance(cfg, (str, os.PathLike)):
