@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import venv
@@ -21,8 +22,9 @@ def test_wheel_install_finds_assets(tmp_path):
     subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--force-reinstall", str(wheel)], check=True)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
+    installed_only = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # not the checkout (conftest)
     out = subprocess.run([str(env_dir / "bin" / "twin"), "info", "--json"], cwd=elsewhere, capture_output=True,
-                         text=True, check=True)
+                         text=True, check=True, env=installed_only)
     info = json.loads(out.stdout)
     assert info["taxels"] == 368
     assert "site-packages" in info["urdf"] and str(REPO) not in info["urdf"]

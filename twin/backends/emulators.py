@@ -38,6 +38,7 @@ from twin.backends.allegro_can import (
     ID_INFO, ID_SERIAL, N_FINGERS, N_JOINTS, CanFrame, CanProtocolError, FingerPosition, OtherFrame, PeriodicRead,
     ServoCommand, TorqueCommand, decode_message, encode_position, wire_id,
 )
+from twin.hand import load_hand
 from twin.tactile.xela import N_TAXELS, parse_frame, serialize_frame
 
 try:  # websockets >= 13
@@ -78,8 +79,6 @@ class AllegroEmulator:
                  bus_kwargs: dict | None = None, log_sets: int = 8192, lockstep: bool = False,
                  reply_timeout_s: float = 0.25):
         if spec is None:
-            from twin.hand import load_hand
-
             spec = load_hand()
         self.spec = spec
         self.channel, self.interface, self.device_id = channel, interface, int(device_id)

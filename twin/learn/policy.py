@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from twin.core.observation import Observation
+from twin.hand import load_hand
 from twin.learn.checkpoint import load_trained
 from twin.learn.model import closed_loop_mix
 
@@ -50,8 +51,6 @@ class PolicyController:
         self.clip_to_limits = clip_to_limits
         self._limits = None
         if clip_to_limits:
-            from twin.hand import load_hand
-
             spec = load_hand()
             self._limits = (spec.lower_rad, spec.upper_rad)
         self.reset()

@@ -23,7 +23,7 @@ import numpy as np
 
 from twin.assets import asset_dir
 from twin.config import atomic_write_text, config_to_dict, dumps_toml, load_config
-from twin.core.trial import read_trial
+from twin.core.trial import TrialError, read_trial
 from twin.hand.spec import N_TAXELS
 from twin.tactile.transducer import (
     DEFAULT_CONFIG,
@@ -104,8 +104,6 @@ def load_recording(sources: list[str | os.PathLike]) -> Recording:
     models: dict[str, str] = {}
     for p in paths:
         if p.suffix in TRIAL_SUFFIXES:
-            from twin.core.trial import TrialError
-
             try:
                 tr = read_trial(p, load_sim=False)
             except TrialError as exc:
