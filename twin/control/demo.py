@@ -181,12 +181,10 @@ class DemoConfig:
     thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
     finger_lift_m: float = 0.01          # ... and up (a long object; its overhang would sag)
-    short_finger_lift_m: float = 0.0     # ... a short object: level. With the lift the tips rode up over the 4 cm
-                                         # sponge's top and tilted it up over the thumb (at its reach limit): 17/20
-                                         # held on seeds 0-19, level 20/20 (see #6 notes)
+    short_finger_lift_m: float = 0.0     # ... a short object: level (lifted tips ride up over a low object's top
+                                         # and tilt it up over the thumb)
     off_centre_squeeze_m: float = 0.04   # ... for a soft long object pinched off its centre: the thumb's line more than
     off_centre_m: float = 0.025          # this far (y) from the object's centre; its overhang sags and levers it out
-                                         # (3 cm let the aligned bag at 135° slip out when the table left)
     squeeze_balance: bool = True         # long objects: scale the finger squeezes so they pull on the thumb's line
     squeeze_boost_max: float = 1.5       # fingers balancing an off-centre pinch squeeze up to this much more
     thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
@@ -195,9 +193,9 @@ class DemoConfig:
     soft_lead_scale: float = 0.45        # soft objects: lead and squeeze scaled by this
     soft_time_scale: float = 1.4         # soft objects: pull segment durations scaled by this
     soft_grasp_scale: float = 1.6        # soft objects: grasp squeeze scaled by this. Paper: weak force for the
-                                         # DRAG, but "firmly grasped by all fingers"; a soft object yields, so it needs
-                                         # a deeper overshoot (pinch: sponge + bag 90° 6/10 at 1.0, see #6 note)
-    palm_pose_is_inertial: bool = False  # observation palm_pose is the palm's COM frame (see report)
+                                         # drag, but "firmly grasped by all fingers"; a soft object yields, so it needs
+                                         # a deeper overshoot
+    palm_pose_is_inertial: bool = False  # treat the observed palm pose as the palm's centre-of-mass frame
     # --- the leader as a person moves it (the paper's leader is a hand in a data glove: it moves smoothly)
     leader_max_vel_rad_s: float = 4.0           # per joint (0 = unbounded); a human finger joint reaches ~5-10 rad/s at most in a
                                                 # fast grasp, a glove operator dragging an object moves slower
