@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from twin.config import dumps_toml
-from twin.control.tasks import run_sim_trial
-from twin.data.trial import read_trial, write_trial
+from twin.orchestrate.tasks import run_sim_trial
+from twin.core.trial import read_trial, write_trial
 
 
 @pytest.mark.slow

@@ -20,11 +20,13 @@ Usage::
 """
 from __future__ import annotations
 
+import argparse
 import asyncio
 import collections
 import json
 import math
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -36,6 +38,7 @@ from twin.backends.allegro_can import (
     ID_INFO, ID_SERIAL, N_FINGERS, N_JOINTS, CanFrame, CanProtocolError, FingerPosition, OtherFrame, PeriodicRead,
     ServoCommand, TorqueCommand, decode_message, encode_position, wire_id,
 )
+from twin.hand import load_hand
 from twin.tactile.xela import N_TAXELS, parse_frame, serialize_frame
 
 try:  # websockets >= 13
@@ -76,8 +79,6 @@ class AllegroEmulator:
                  bus_kwargs: dict | None = None, log_sets: int = 8192, lockstep: bool = False,
                  reply_timeout_s: float = 0.25):
         if spec is None:
-            from twin.hand import load_hand
-
             spec = load_hand()
         self.spec = spec
         self.channel, self.interface, self.device_id = channel, interface, int(device_id)
@@ -585,9 +586,6 @@ def main(argv: list[str] | None = None) -> int:
     ``--interface udp_multicast --channel 239.74.163.2`` or ``--interface socketcan --channel vcan0``
     and the same two values in the backend's ``[can]`` table.
     """
-    import argparse
-    import sys
-
     ap = argparse.ArgumentParser(prog="python -m twin.backends.emulators", description=main.__doc__)
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default="239.74.163.2")

@@ -5,7 +5,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from twin.backends.base import Observation
+from twin.core.observation import Observation
 
 
 @runtime_checkable
@@ -15,6 +15,10 @@ class Controller(Protocol):
     ``reset()`` is called once before the first tick of an episode (``info`` carries the
     backend's metadata: object, orientation, seed... when known); ``act(obs)`` returns the
     (16,) leader joint targets in rad for the next tick.
+
+    Two optional attributes end up in the trial file (``meta.extra``): ``config``, a dataclass of
+    the controller's settings (``controller_config``), and ``log``, a list of its decisions as
+    ``(tick, phase, note)`` (``controller_log``).
     """
 
     name: str

@@ -99,7 +99,7 @@ def _world_trial(object_name: str, n_ticks: int) -> dict:
     physics (substeps_per_tick engine steps incl. the PD law), one full sensor sample and the same
     sample by the NumPy reference (field and transducer), timed apart."""
     from twin.backends import make_backend
-    from twin.control.tasks import make_controller
+    from twin.orchestrate.tasks import make_controller
 
     with make_backend("sim") as b:
         obs = b.reset(seed=0, scene=object_name)

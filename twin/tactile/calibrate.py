@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.assets import asset_dir
 from twin.config import atomic_write_text, config_to_dict, dumps_toml, load_config
+from twin.core.trial import TrialError, read_trial
 from twin.hand.spec import N_TAXELS
 from twin.tactile.transducer import (
     DEFAULT_CONFIG,
@@ -103,16 +105,12 @@ def expand_paths(sources: list[str | os.PathLike], suffixes: tuple[str, ...], wh
 
 def load_recording(sources: list[str | os.PathLike]) -> Recording:
     """Read xela JSON frames / JSON-lines recordings / trial files (files, directories or globs)."""
-    from twin.data.trial import read_trial
-
     paths = expand_paths(sources, (".json", ".jsonl", ".h5"))
     counts: list[np.ndarray] = []
     forces: list[np.ndarray | None] = []
     models: dict[str, str] = {}
     for p in paths:
         if p.suffix in TRIAL_SUFFIXES:
-            from twin.data.trial import TrialError
-
             try:
                 tr = read_trial(p, load_sim=False)
             except TrialError as exc:
@@ -174,15 +172,13 @@ def calibrate(name: str, rest: list[str | os.PathLike] | None, out_dir: str | os
     parameters are fitted on them (held out: ``test`` name globs, else ``holdout`` of them) and a
     report ``<name>.report.{json,md,png}`` is written. Without ``rest`` the base baseline is kept.
     ``fit_options``: keyword arguments of :func:`twin.tactile.module_fit.fit_modules` (``cap``, ``max_nfev``)."""
-    from twin.assets import asset_dir
-
     if not name or any(c in name for c in "/\\ "):
         raise CalibrationError(f"calibration name {name!r} must be a plain file stem")
     out = Path(out_dir)
     base_path = Path(base) if base else asset_dir("calibration") / DEFAULT_CONFIG
     params = load_config(TransducerParams, base_path)
     if modules:
-        from twin.tactile.module_report import calibrate_modules
+        from twin.tactile.module_report import calibrate_modules  # matplotlib: only when modules are fitted
 
         return calibrate_modules(name, out, base_path, params, modules, rest=rest, loaded=loaded, test=test,
                                  holdout=holdout, taxel_order=taxel_order, **(fit_options or {}))
