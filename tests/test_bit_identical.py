@@ -27,9 +27,9 @@ TOOLS = Path(__file__).resolve().parents[1] / "tools"
 PLATFORM = ("2.4.6", "3.2.7", "x86_64", "3.11")
 CASES = {
     "corrugated_box": (["--ticks", "200"],
-                       "409486ab26f125d131c313bb26f070dc540b538d9cecd857eef43aeebc19b4c5"),
+                       "afa8f472f549e428242cbed40dad1bc9b5a3eb7ed0672e6c09812f907f61a191"),
     "sponge": (["--ticks", "100", "--no-eval"],
-               "6e3e086f4b78cb91ec9a1eb6f4c9b63a9b2a8e2d5a7acc6d43248c082ad745c3"),
+               "051e5f7612b2bd1b0f6ede8087978a9983f0473a85a1ecb41205dc62a1dd6f60"),
 }
 
 
@@ -45,8 +45,10 @@ def _platform() -> tuple[str, ...]:
             f"{sys.version_info[0]}.{sys.version_info[1]}")
 
 
-@pytest.mark.parametrize("obj", sorted(CASES))
-def test_a_sim_trial_is_bit_identical_to_its_recording(obj, tmp_path, twin_cli):
+@pytest.mark.parametrize("obj,kernel", [(obj, "numba") for obj in sorted(CASES)] + [("corrugated_box", "numpy")])
+def test_a_sim_trial_is_bit_identical_to_its_recording(obj, kernel, tmp_path, twin_cli, monkeypatch):
+    """Both tactile paths (the compiled kernels and the NumPy reference) write the same file."""
+    monkeypatch.setenv("TWIN_TACTILE_KERNEL", kernel)
     if _platform() != PLATFORM:
         pytest.skip(f"fingerprints recorded with (numpy, pybullet, machine, python) = {PLATFORM}, "
                     f"this is {_platform()}")
