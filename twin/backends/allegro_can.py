@@ -89,7 +89,7 @@ class CanFrame(NamedTuple):
 
     def to_message(self):
         """This frame as a ``can.Message`` (standard id)."""
-        import can
+        import can  # imported on use: python-can is heavy to load
 
         return can.Message(arbitration_id=self.arbitration_id, data=self.data, is_extended_id=False,
                            is_remote_frame=self.is_remote, dlc=0 if self.is_remote else len(self.data))
@@ -508,7 +508,7 @@ class AllegroCAN:
         """Open the bus and start the receive/PD thread. Raises HardwareFault naming the interface."""
         if self._thread is not None:
             return self
-        import can
+        import can  # imported on use: python-can is heavy to load
 
         try:
             self._bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,

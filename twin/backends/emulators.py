@@ -118,7 +118,7 @@ class AllegroEmulator:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "AllegroEmulator":
-        import can
+        import can  # imported on use: python-can is heavy to load
 
         if self._thread is not None:
             return self

@@ -119,7 +119,7 @@ class TrialIndex:
         records, errors = [], []
         it: Iterable[Path] = paths
         if progress:
-            from tqdm import tqdm
+            from tqdm import tqdm  # imported on use: tqdm is heavy to load
 
             it = tqdm(paths, desc="index", unit="trial", file=sys.stderr)
         for p in it:

@@ -126,7 +126,7 @@ def _episode_columns(trial: Trial, ep: int, start: int, task_index: int, fps: fl
 
 
 def _arrow_table(cols: dict[str, np.ndarray], feats: dict[str, _Feature]):
-    import pyarrow as pa
+    import pyarrow as pa  # imported on use: pyarrow is heavy to load
 
     arrays, fields = [], []
     for key, ft in feats.items():
@@ -169,7 +169,7 @@ def _aggregate(per_ep: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 def _tasks_table(tasks: list[str]):
     """tasks.parquet as LeRobot writes it from pandas: column task_index, index named "task"."""
-    import pyarrow as pa
+    import pyarrow as pa  # imported on use: pyarrow is heavy to load
 
     pandas_meta = {
         "index_columns": ["task"],
@@ -201,7 +201,7 @@ def export_lerobot(sources: str | os.PathLike | Iterable[str | os.PathLike], out
     is formatted with object, object_words, orientation_deg, domain. ``only_success`` drops trials
     whose evaluator flag ``success`` is false. Returns the written info.json dict.
     """
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # imported on use: pyarrow is heavy to load
 
     if tactile not in ("raw", "tokens"):
         raise ExportError(f"tactile must be 'raw' or 'tokens', got {tactile!r}")
@@ -324,8 +324,8 @@ def export_lerobot(sources: str | os.PathLike | Iterable[str | os.PathLike], out
 
 
 def _write_episodes(root: Path, rows: list[dict[str, Any]]) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    import pyarrow as pa  # imported on use: pyarrow is heavy to load
+    import pyarrow.parquet as pq  # imported on use: pyarrow is heavy to load
 
     keys = list(rows[0])
     cols = {}

@@ -110,9 +110,9 @@ def _open_reader(path: Path):
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such bag")
     if _is_ros1(path):
-        from rosbags.rosbag1 import Reader
+        from rosbags.rosbag1 import Reader  # imported on use: rosbags (optional) is heavy to load
     elif path.is_dir() or path.suffix in (".mcap", ".db3"):
-        from rosbags.rosbag2 import Reader
+        from rosbags.rosbag2 import Reader  # imported on use: rosbags (optional) is heavy to load
     else:
         raise RosbagImportError(f"{path}: not a ROS bag (expected a ROS1 .bag file, or a ROS2 bag directory, "
                                 f".mcap or .db3 file)")
@@ -128,8 +128,8 @@ def _open_reader(path: Path):
 
 def _embedded_types(connections) -> dict:
     """Types from the message definitions stored in the bag (only the connections we read)."""
-    from rosbags.interfaces import MessageDefinitionFormat
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+    from rosbags.interfaces import MessageDefinitionFormat  # imported on use: rosbags (optional) is heavy to load
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg  # imported on use: rosbags (optional) is heavy to load
 
     typs: dict = {}
     for c in connections:
@@ -148,7 +148,7 @@ def _embedded_types(connections) -> dict:
 
 def xela_types() -> dict:
     """Parse trees of the xela message types (both ROS1 and ROS2 package names), for a rosbags typestore."""
-    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys import get_types_from_msg  # imported on use: rosbags (optional) is heavy to load
 
     typs: dict = {}
     for pkg in XELA_SERVER_PACKAGES:
@@ -162,7 +162,7 @@ def xela_types() -> dict:
 def build_typestore(connections, *, ros1: bool):
     """A typestore for these connections: the bag's own definitions, then the standard ROS types and the
     xela types for anything the bag does not define."""
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import Stores, get_typestore  # imported on use: rosbags (optional) is heavy to load
 
     base = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     typs = _embedded_types(connections)

@@ -259,7 +259,7 @@ def _tip_hull_points(taxels: np.ndarray, base_z: float) -> np.ndarray:
 
 
 def _shape_mesh(shape):
-    import trimesh
+    import trimesh  # imported on use: trimesh is heavy to load
 
     if isinstance(shape, Box):
         m = trimesh.creation.box(extents=shape.size)
@@ -270,7 +270,7 @@ def _shape_mesh(shape):
 
 def link_mass_properties(shapes: list, mass_kg: float) -> tuple[np.ndarray, np.ndarray]:
     """COM (3,) m and inertia tensor (3,3) kg·m² about the COM, uniform density over the shapes."""
-    import trimesh
+    import trimesh  # imported on use: trimesh is heavy to load
 
     mesh = trimesh.util.concatenate([_shape_mesh(s) for s in shapes])
     vol = sum(_shape_mesh(s).volume for s in shapes)
@@ -435,7 +435,7 @@ def write_urdf(variant: Variant, geo: dict[str, list], path: Path) -> None:
 
 
 def write_mesh(shape: Mesh, urdf_dir: Path) -> None:
-    import trimesh
+    import trimesh  # imported on use: trimesh is heavy to load
 
     hull = trimesh.convex.convex_hull(shape.vertices)
     (urdf_dir / shape.filename).parent.mkdir(parents=True, exist_ok=True)

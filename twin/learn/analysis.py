@@ -67,10 +67,10 @@ def pca(X: np.ndarray, n: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def analyze(checkpoint: str | os.PathLike, trials: list[str | os.PathLike], out_dir: str | os.PathLike,
             device: str = "cpu", max_attention_plots: int = 12, progress: bool = True) -> dict:
     """Write the attention and PCA figures for ``trials`` into ``out_dir``; returns a summary dict."""
-    import matplotlib
+    import matplotlib  # imported on use: matplotlib is heavy to load
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # imported on use: matplotlib is heavy to load
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     spec = load_hand()
@@ -167,10 +167,10 @@ def plot_loss_curves(run_dirs: list[str | os.PathLike], out_png: str | os.PathLi
     Reads each run's ``metrics.csv`` (domain ``all``); one panel for the total loss, one per modality.
     Returns {run name: {"steps": [...], "train": [...], "val_steps": [...], "val": [...]}}.
     """
-    import matplotlib
+    import matplotlib  # imported on use: matplotlib is heavy to load
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # imported on use: matplotlib is heavy to load
 
     curves: dict[str, dict] = {}
     for d in run_dirs:

@@ -48,7 +48,7 @@ class ChannelBounds:
 
 def _affine(x, lo: np.ndarray, scale: np.ndarray, low: float, inverse: bool):
     try:
-        import torch
+        import torch  # imported on use: torch is heavy to load
 
         if isinstance(x, torch.Tensor):
             dt = x.dtype if x.is_floating_point() else torch.float32

@@ -341,7 +341,7 @@ class MetricLog:
         self.tb = None
         if enable_tb:
             try:
-                from torch.utils.tensorboard import SummaryWriter
+                from torch.utils.tensorboard import SummaryWriter  # imported on use: torch is heavy to load
 
                 self.tb = SummaryWriter(str(out_dir / "tb"))
             except ImportError:  # tensorboard not installed: CSV only

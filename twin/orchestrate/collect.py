@@ -419,7 +419,7 @@ def _run_pool(todo: list[TrialTask], out: Path, runner, workers: int, max_tasks_
 
 def _import_ray():
     try:
-        import ray
+        import ray  # imported on use: ray (optional) is heavy to load
     except ImportError as exc:
         raise CollectError("--ray needs the optional Ray extra: pip install 'twin[ray]'") from exc
     return ray

@@ -175,7 +175,7 @@ def render_trial(trial_or_path, out_path: str | os.PathLike, config: RenderConfi
     try:
         frames = iter_frames(trial, cfg, info=info)
         if cfg.progress:
-            from tqdm import tqdm
+            from tqdm import tqdm  # imported on use: tqdm is heavy to load
 
             bar = tqdm(total=trial.n_ticks, desc=f"render {out_path.name}", unit="frame", file=sys.stderr,
                        leave=False)

@@ -78,14 +78,14 @@ def frame_layout(config: RenderConfig) -> FrameLayout:
 
 
 def _put(img, text, org, scale=0.38, colour=TEXT_RGB):
-    import cv2
+    import cv2  # imported on use: OpenCV is heavy to load
 
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def text_width_px(text: str, scale: float) -> int:
     """Width in pixels of ``text`` drawn by :func:`_put` at ``scale``."""
-    import cv2
+    import cv2  # imported on use: OpenCV is heavy to load
 
     return int(cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0])
 
@@ -201,13 +201,13 @@ class FrameRenderer:
         ci = self.scene.render(cam, rw, rh)
         if (rw, rh) == (w, h):
             return ci
-        import cv2
+        import cv2  # imported on use: OpenCV is heavy to load
 
         return ci._replace(rgb=cv2.resize(ci.rgb, (w, h), interpolation=cv2.INTER_LINEAR),
                            depth_m=cv2.resize(ci.depth_m, (w, h), interpolation=cv2.INTER_NEAREST))
 
     def _draw_glyphs(self, tile: np.ndarray, ci, cam, taxels_w: np.ndarray, forces: np.ndarray) -> None:
-        import cv2
+        import cv2  # imported on use: OpenCV is heavy to load
 
         h, w = tile.shape[:2]
         fz = forces[:, 2]
@@ -232,7 +232,7 @@ class FrameRenderer:
         draw_colour_bar(img, lay.colour_bar, self.config.force_max_N)
 
     def _draw_joints(self, img: np.ndarray, t: int) -> None:
-        import cv2
+        import cv2  # imported on use: OpenCV is heavy to load
 
         x, y, w, h = self.layout.joints
         top, bottom = y + 16, y + h - 16

@@ -127,7 +127,7 @@ def scene_placement(params: dict) -> ScenePlacement:
 
 def _oriented_hull(points: np.ndarray) -> np.ndarray:
     """Triangles (F, 3) over ``points`` (N, 3): their convex hull, wound outward."""
-    from scipy.spatial import ConvexHull
+    from scipy.spatial import ConvexHull  # imported on use: scipy is heavy to load
 
     hull = ConvexHull(points)
     faces = hull.simplices.copy()

@@ -125,7 +125,7 @@ def taxel_forces_N(counts: np.ndarray, baseline: np.ndarray) -> np.ndarray:
 
 
 def _inferno_lut() -> np.ndarray:
-    import cv2
+    import cv2  # imported on use: OpenCV is heavy to load
 
     ramp = np.arange(256, dtype=np.uint8).reshape(256, 1)
     return cv2.applyColorMap(ramp, cv2.COLORMAP_INFERNO)[:, 0, ::-1].copy()  # (256, 3) RGB
@@ -146,7 +146,7 @@ def force_colours(fz_N: np.ndarray, force_max_N: float) -> np.ndarray:
 def draw_taxel_map(img: np.ndarray, geom: TaxelMapGeometry, forces_N: np.ndarray, force_max_N: float,
                    shear_max_N: float) -> None:
     """Draw cells and shear arrows into ``img`` (H, W, 3) uint8 RGB in place."""
-    import cv2
+    import cv2  # imported on use: OpenCV is heavy to load
 
     cols = force_colours(forces_N[:, 2], force_max_N)
     where, index = geom.pixels
@@ -163,7 +163,7 @@ def draw_taxel_map(img: np.ndarray, geom: TaxelMapGeometry, forces_N: np.ndarray
 
 def draw_colour_bar(img: np.ndarray, rect: tuple[int, int, int, int], force_max_N: float) -> None:
     """Horizontal colour bar 0..force_max_N with end labels."""
-    import cv2
+    import cv2  # imported on use: OpenCV is heavy to load
 
     x, y, w, h = rect
     lut = colormap_rgb()

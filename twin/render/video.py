@@ -40,7 +40,7 @@ class Mp4Writer:
 
     def __init__(self, path: str | os.PathLike, width: int, height: int, fps: float, *, crf: int = 20,
                  preset: str = "medium") -> None:
-        import imageio_ffmpeg
+        import imageio_ffmpeg  # imported on use: imageio-ffmpeg is heavy to load
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -76,7 +76,7 @@ class Mp4Writer:
 
 def iter_video(path: str | os.PathLike) -> Iterator[np.ndarray]:
     """Decoded frames (H, W, 3) uint8 RGB of a video file."""
-    import imageio_ffmpeg
+    import imageio_ffmpeg  # imported on use: imageio-ffmpeg is heavy to load
 
     gen = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
     meta = next(gen)
@@ -95,7 +95,7 @@ def read_video(path: str | os.PathLike) -> np.ndarray:
 
 def probe_video(path: str | os.PathLike) -> VideoInfo:
     """Codec, size, fps (from ffmpeg's stream header) and the number of frames that actually decode."""
-    import imageio_ffmpeg
+    import imageio_ffmpeg  # imported on use: imageio-ffmpeg is heavy to load
 
     gen = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
     meta = next(gen)

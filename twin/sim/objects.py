@@ -157,7 +157,7 @@ class ObjectSpec:
 
     # ------------------------------------------------------------------ geometry
     def _primitive_mesh(self, shape: str, size, pos, axis: str):
-        import trimesh
+        import trimesh  # imported on use: trimesh is heavy to load
 
         size = np.asarray(size, dtype=float)
         if shape == "box":
@@ -184,7 +184,7 @@ class ObjectSpec:
 
     def visual_mesh(self):
         """Rest geometry as a ``trimesh.Trimesh`` in the object frame (m)."""
-        import trimesh
+        import trimesh  # imported on use: trimesh is heavy to load
 
         if self.soft:
             tm = self.tet_mesh()

@@ -258,7 +258,7 @@ class World:
                 if part.axis == "x":
                     orn = list(p.getQuaternionFromEuler([0, math.pi / 2, 0]))
             else:  # ellipsoid -> convex mesh
-                import trimesh
+                import trimesh  # imported on use: trimesh is heavy to load
 
                 t = p.GEOM_MESH
                 m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)

@@ -485,7 +485,7 @@ def fit_modules(recordings: list[ModuleRecording], test: list[str], base: Transd
     the base parameters and from each of ``starts`` (shape parameters, widths in mm) and keeps the best."""
     import time
 
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares  # imported on use: scipy is heavy to load
 
     t0 = time.perf_counter()
     geo = geometry or module_geometry()

@@ -33,10 +33,10 @@ from twin.tactile.transducer import CalibrationError, TransducerParams, fit_base
 
 def _plot_png(fit: ModuleFitResult, n_channels: int = 4) -> bytes:
     """Real vs fitted counts (above the baseline) of the most loaded channels of a held-out recording."""
-    import matplotlib
+    import matplotlib  # imported on use: matplotlib is heavy to load
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # imported on use: matplotlib is heavy to load
 
     tr = fit.traces
     real, fitted = np.asarray(tr["real"]), np.asarray(tr["fitted"])

@@ -367,7 +367,7 @@ class Transducer:
         loads, then the per-taxel 3x3 coupling, then the sensitivity). Entries of ``spread`` /
         ``poisson`` across modules (none for :meth:`from_params`) merge those modules into one block."""
         if getattr(self, "_blk_cache", None) is None:
-            from scipy.sparse.csgraph import connected_components
+            from scipy.sparse.csgraph import connected_components  # imported on use: scipy is heavy to load
 
             link = (self.spread != 0) | (self.poisson != 0).any(axis=-1)
             if self.rim is not None:
