@@ -36,6 +36,7 @@ name (and never damages a previous file of that name).
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import io
 import json
@@ -44,7 +45,7 @@ import secrets
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
@@ -606,19 +607,35 @@ def read_info(path: str | os.PathLike, *, verify: bool = True) -> TrialInfo:
     attribute checksum is checked either way.
     """
     path = Path(path)
+    with _reading(path, verify) as (f, meta, T, has_sim, _):
+        pass
+    return TrialInfo(path=path, meta=meta, n_ticks=T, has_sim=has_sim, size_bytes=path.stat().st_size)
+
+
+class _Stage:
+    """What is being read (``at``), for an error from deep inside HDF5."""
+
+    at = "attributes"
+
+
+@contextlib.contextmanager
+def _reading(path: Path, verify: bool) -> Iterator[tuple[h5py.File, TrialMeta, int, bool, _Stage]]:
+    """The open file after the seal, the attributes and the dataset headers are checked: yields
+    (file, meta, ticks, has_sim, stage); set ``stage.at`` to name what the body reads. Anything the
+    HDF5 library raises on a damaged file becomes one TrialError naming the file and that field."""
     src = str(path)
     f, seal = _open(path, verify)
-    at = "attributes"  # what was being read, for an error from deep inside HDF5
+    stage = _Stage()
     try:
         with f:
             meta, attrs = _header(f, src, seal)
-            at = "dataset headers"
+            stage.at = "dataset headers"
             T, has_sim = _check_layout(f, attrs, src)
+            yield f, meta, T, has_sim, stage
     except TrialError:
         raise
     except Exception as exc:  # anything else the HDF5 library raises on a damaged file
-        raise _err(src, f"file is corrupt (field '{at}')", exc) from exc
-    return TrialInfo(path=path, meta=meta, n_ticks=T, has_sim=has_sim, size_bytes=path.stat().st_size)
+        raise _err(src, f"file is corrupt (field '{stage.at}')", exc) from exc
 
 
 def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool = True) -> Trial:
@@ -632,52 +649,42 @@ def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool =
     """
     path = Path(path)
     src = str(path)
-    f, seal = _open(path, verify)
-    at = "attributes"  # what was being read, for an error from deep inside HDF5
-    try:
-        with f:
-            meta, attrs = _header(f, src, seal)
-            at = "dataset headers"
-            _, has_sim = _check_layout(f, attrs, src)
-            sim = None
-            if load_sim and has_sim:
-                at = "sim"
-                g = f["sim"]
-                gs = src + ":sim"
-                nodes = _read(g, "object_nodes_m", gs) if "object_nodes_m" in g else None
-                contacts = None
-                if "contacts" in g:
-                    at = "sim/contacts"
-                    cg = g["contacts"]
-                    cs = src + ":sim/contacts"
-                    try:
-                        cattrs = {k: cg.attrs[k] for k in cg.attrs.keys()}
-                    except Exception as exc:
-                        raise _err(src, "attributes of 'sim/contacts' are corrupt", exc) from exc
-                    _check_attrs_crc(cattrs, None, src, "sim/contacts.")
-                    try:
-                        names = json.loads(_attr_str(cattrs.get("link_names", "[]")))
-                        if not isinstance(names, list):
-                            raise TypeError(f"a JSON {type(names).__name__}, not a list")
-                    except Exception as exc:
-                        raise _err(src, "attribute 'sim/contacts.link_names' is corrupt", exc) from exc
-                    contacts = ContactLog(
-                        tick=_read(cg, "tick", cs), link=_read(cg, "link", cs), position_m=_read(cg, "position_m", cs),
-                        normal=_read(cg, "normal", cs), normal_force_N=_read(cg, "normal_force_N", cs),
-                        link_names=tuple(str(n) for n in names))
-                sim = SimState(object_pose=_read(g, "object_pose", gs), table_pos_m=_read(g, "table_pos_m", gs),
-                               object_nodes_m=nodes, contacts=contacts)
-            at = "datasets"
-            trial = Trial(
-                time_s=_read(f, "time_s", src), joint_pos_rad=_read(f, "joint_pos_rad", src),
-                joint_vel_rad_s=_read(f, "joint_vel_rad_s", src), leader_rad=_read(f, "leader_rad", src),
-                tactile_counts=_read(f, "tactile_counts", src), meta=meta, sim=sim,
-                wall_time_s=_read(f, "wall_time_s", src) if "wall_time_s" in f else None, path=path,
-            )
-    except TrialError:
-        raise
-    except Exception as exc:
-        raise _err(src, f"file is corrupt (field '{at}')", exc) from exc
+    with _reading(path, verify) as (f, meta, _, has_sim, stage):
+        sim = None
+        if load_sim and has_sim:
+            stage.at = "sim"
+            g = f["sim"]
+            gs = src + ":sim"
+            nodes = _read(g, "object_nodes_m", gs) if "object_nodes_m" in g else None
+            contacts = None
+            if "contacts" in g:
+                stage.at = "sim/contacts"
+                cg = g["contacts"]
+                cs = src + ":sim/contacts"
+                try:
+                    cattrs = {k: cg.attrs[k] for k in cg.attrs.keys()}
+                except Exception as exc:
+                    raise _err(src, "attributes of 'sim/contacts' are corrupt", exc) from exc
+                _check_attrs_crc(cattrs, None, src, "sim/contacts.")
+                try:
+                    names = json.loads(_attr_str(cattrs.get("link_names", "[]")))
+                    if not isinstance(names, list):
+                        raise TypeError(f"a JSON {type(names).__name__}, not a list")
+                except Exception as exc:
+                    raise _err(src, "attribute 'sim/contacts.link_names' is corrupt", exc) from exc
+                contacts = ContactLog(
+                    tick=_read(cg, "tick", cs), link=_read(cg, "link", cs), position_m=_read(cg, "position_m", cs),
+                    normal=_read(cg, "normal", cs), normal_force_N=_read(cg, "normal_force_N", cs),
+                    link_names=tuple(str(n) for n in names))
+            sim = SimState(object_pose=_read(g, "object_pose", gs), table_pos_m=_read(g, "table_pos_m", gs),
+                           object_nodes_m=nodes, contacts=contacts)
+        stage.at = "datasets"
+        trial = Trial(
+            time_s=_read(f, "time_s", src), joint_pos_rad=_read(f, "joint_pos_rad", src),
+            joint_vel_rad_s=_read(f, "joint_vel_rad_s", src), leader_rad=_read(f, "leader_rad", src),
+            tactile_counts=_read(f, "tactile_counts", src), meta=meta, sim=sim,
+            wall_time_s=_read(f, "wall_time_s", src) if "wall_time_s" in f else None, path=path,
+        )
     trial.validate(src)
     return trial
 

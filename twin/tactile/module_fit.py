@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.tactile.transducer import CalibrationError, TransducerParams
+from twin.tactile.transducer import CalibrationError, TransducerParams, block_map, neighbour_maps
 
 MODULE_ID = "10"  # a uSPa44 (4x4) on link_1.0: the geometry of a 4x4 module
 N_MOD = 16
@@ -88,7 +88,7 @@ def module_geometry(spec=None, module: str = MODULE_ID) -> ModuleGeometry:
 def base_sensitivity(params: TransducerParams, geo: ModuleGeometry) -> np.ndarray:
     """The (3,) LSB/N the transducer gives this module's taxels: its module type's entry of
     ``module_sensitivity_LSB_per_N`` where the parameters have one, else the per-axis fields."""
-    per_type = getattr(params, "module_sensitivity_LSB_per_N", None) or {}
+    per_type = params.module_sensitivity_LSB_per_N
     if geo.module_type in per_type:
         return np.asarray(per_type[geo.module_type], float)
     return np.array([params.sensitivity_x_LSB_per_N, params.sensitivity_y_LSB_per_N, params.sensitivity_z_LSB_per_N])
@@ -101,26 +101,13 @@ def module_map(xy_mm: np.ndarray, spread_frac: float, spread_sigma_mm: float, po
     crosstalk spread, Poisson shear from the spread normal loads, the zero-sum negative rim, then the
     per-axis ``sensitivity`` (3,) (unit scatter and cross-axis coupling left out: identity).
 
-    The same construction as :meth:`twin.tactile.transducer.Transducer.from_params` restricted to one
-    module whose shear axes are the plane's x / y (checked against it in the tests)."""
+    The transducer's own :func:`~twin.tactile.transducer.neighbour_maps` and
+    :func:`~twin.tactile.transducer.block_map` for one module whose shear axes are the plane's x / y
+    (checked against :meth:`~twin.tactile.transducer.Transducer.module_block` in the tests)."""
     m = len(xy_mm)
-    diff = xy_mm[:, None, :] - xy_mm[None, :, :]
-    d2 = (diff ** 2).sum(-1)
-    off = ~np.eye(m, dtype=bool)
-    k = np.where(off, np.exp(-d2 / (2 * spread_sigma_mm ** 2)), 0.0)
-    k /= k.sum(axis=1, keepdims=True)
-    S = (1 - spread_frac) * np.eye(m) + spread_frac * k
-    g = np.where(off, np.exp(-d2 / (2 * poisson_sigma_mm ** 2)), 0.0)
-    unitv = diff / np.sqrt(np.maximum(d2, 1e-18))[..., None]
-    PS = np.einsum("ija,jk->aik", unitv * (poisson_frac * g)[..., None], S)
-    ring = np.where(off, np.exp(-d2 / (2 * rim_sigma_mm ** 2)), 0.0)
-    R = rim_frac * ring / ring.sum(axis=0, keepdims=True)
-    V = np.zeros((m, 3, m, 3))
-    for ax in range(3):
-        V[:, ax, :, ax] = S
-    V[:, 0, :, 2] += PS[0]
-    V[:, 1, :, 2] += PS[1]
-    V[:, 2, :, 2] += np.diag(R.sum(axis=0)) - R
+    S, P, R = neighbour_maps(xy_mm[:, None, :] - xy_mm[None, :, :], np.ones((m, m), bool), spread_frac,
+                             spread_sigma_mm, poisson_frac, poisson_sigma_mm, rim_frac, rim_sigma_mm)
+    V = block_map(S, P, R)
     V *= np.asarray(sensitivity, float)[None, :, None, None]
     return V.reshape(3 * m, 3 * m)
 

@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from twin.config import atomic_write_text, config_to_dict, dumps_toml
+from twin.config import atomic_write_bytes, atomic_write_text, config_to_dict, dumps_toml
 from twin.tactile.module_fit import (
     AXES,
     GLOBAL_FIELDS,
@@ -58,18 +56,6 @@ def _plot_png(fit: ModuleFitResult, n_channels: int = 4) -> bytes:
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
     return buf.getvalue()
-
-
-def _write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _markdown(name: str, fit: ModuleFitResult, params: TransducerParams, base_name: str) -> str:
@@ -138,7 +124,7 @@ def calibrate_modules(name: str, out: Path, base_path: Path, params: TransducerP
               (toml_path, lambda p: atomic_write_text(p, header + dumps_toml(config_to_dict(params)))),
               (out / f"{name}.report.json", lambda p: atomic_write_text(p, json.dumps(rep.to_dict(), indent=2))),
               (out / f"{name}.report.md", lambda p: atomic_write_text(p, md)),
-              (out / f"{name}.report.png", lambda p: _write_bytes(p, png))]
+              (out / f"{name}.report.png", lambda p: atomic_write_bytes(p, png))]
     done: list[Path] = []
     try:
         for path, write in writes:

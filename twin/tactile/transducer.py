@@ -184,6 +184,62 @@ def fit_sensitivity(frames: np.ndarray, forces_N: np.ndarray, baseline: np.ndarr
         return np.where(den > 1e-12, (c * f).sum(axis=0) / den, np.nan)
 
 
+def _checked_forces(forces_N: np.ndarray) -> np.ndarray:
+    """``forces_N`` as a (368, 3) float64 array (no copy if it is one); ValueError otherwise."""
+    f = forces_N if type(forces_N) is np.ndarray and forces_N.dtype == np.float64 else np.asarray(forces_N, float)
+    if f.shape != (N_TAXELS, 3):
+        raise ValueError(f"forces_N must be (368, 3), got {f.shape}")
+    return f
+
+
+def neighbour_maps(diff: np.ndarray, same: np.ndarray, spread_frac: float, spread_sigma: float,
+                   poisson_frac: float, poisson_sigma: float, rim_frac: float, rim_sigma: float,
+                   axes: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The linear neighbour effects of n taxels (steps 1-2 of the module docstring): ``spread`` (n, n),
+    ``poisson`` (n, n, 2) shear x/y of taxel i per N of normal load at j, ``rim`` (n, n) -z of i per N
+    at j. ``diff`` (n, n, D) = p_i - p_j, ``same`` (n, n) bool: i and j share a module; sigmas in the
+    unit of ``diff``; ``axes`` = (shear_x, shear_y), each (n, D), or None if ``diff`` is already in the
+    shear plane (D = 2)."""
+    n = len(diff)
+    d2 = (diff ** 2).sum(-1)
+    off = same & ~np.eye(n, dtype=bool)
+    k = np.where(off, np.exp(-d2 / (2 * spread_sigma ** 2)), 0.0)
+    rs = k.sum(axis=1, keepdims=True)
+    k = np.divide(k, rs, out=np.zeros_like(k), where=rs > 0)
+    a = np.where(rs[:, 0] > 0, spread_frac, 0.0)[:, None]
+    spread = (1 - a) * np.eye(n) + a * k
+    g = np.where(off, np.exp(-d2 / (2 * poisson_sigma ** 2)), 0.0)
+    unitv = diff / np.sqrt(np.maximum(d2, 1e-18))[..., None]
+    if axes is None:
+        comp = unitv[..., :2]
+    else:
+        comp = np.stack([np.einsum("ijk,ik->ij", unitv, axes[0]), np.einsum("ijk,ik->ij", unitv, axes[1])], axis=-1)
+    pois = comp * (poisson_frac * g)[..., None]
+    # negative rim: a normal load at j pulls the skin around it, whose taxels read -rim_frac N per N
+    # (Gaussian weights over the same module, self excluded) while j reads that much more, so
+    # the module's summed normal reading is unchanged (a sharpening, zero-sum kernel)
+    ring = np.where(off, np.exp(-d2 / (2 * rim_sigma ** 2)), 0.0)
+    cs = ring.sum(axis=0, keepdims=True)
+    rim = rim_frac * np.divide(ring, cs, out=np.zeros_like(ring), where=cs > 0)
+    return spread, pois, rim
+
+
+def block_map(spread: np.ndarray, poisson: np.ndarray, rim: np.ndarray | None) -> np.ndarray:
+    """(m, 3, m, 3) N-equivalent of reading i, axis a per N of force at k, axis b, for one block of
+    :func:`neighbour_maps` (before coupling and sensitivity): the spread on every axis, the Poisson
+    shear of the spread normal loads, the zero-sum rim on z."""
+    m = len(spread)
+    PS = np.einsum("ija,jk->aik", poisson, spread)  # (2, m, m): shear from normals
+    V = np.zeros((m, 3, m, 3))
+    for ax in range(3):
+        V[:, ax, :, ax] = spread
+    V[:, 0, :, 2] += PS[0]
+    V[:, 1, :, 2] += PS[1]
+    if rim is not None:  # zero-sum: the ring's negative reading moves to the loaded taxel
+        V[:, 2, :, 2] += np.diag(rim.sum(axis=0)) - rim
+    return V
+
+
 @dataclass
 class _State:
     hyst: np.ndarray  # (368, 3) counts (N-equivalent x sensitivity), play-operator state
@@ -257,23 +313,9 @@ class Transducer:
         coup = np.eye(3)[None] + params.cross_axis_std * unit.standard_normal((N_TAXELS, 3, 3)) * (1 - np.eye(3))
         same = lay.module_id[:, None] == lay.module_id[None, :]
         diff = lay.pos_m[:, None, :] - lay.pos_m[None, :, :]  # p_i - p_j, link frame (same module = same link)
-        d2 = (diff ** 2).sum(-1)
-        off = same & ~np.eye(N_TAXELS, dtype=bool)
-        k = np.where(off, np.exp(-d2 / (2 * params.spread_sigma_m ** 2)), 0.0)
-        rs = k.sum(axis=1, keepdims=True)
-        k = np.divide(k, rs, out=np.zeros_like(k), where=rs > 0)
-        a = np.where(rs[:, 0] > 0, params.spread_frac, 0.0)[:, None]
-        spread = (1 - a) * np.eye(N_TAXELS) + a * k
-        g = np.where(off, np.exp(-d2 / (2 * params.poisson_sigma_m ** 2)), 0.0)
-        unitv = diff / np.sqrt(np.maximum(d2, 1e-18))[..., None]
-        pois = np.stack([np.einsum("ijk,ik->ij", unitv, lay.shear_x), np.einsum("ijk,ik->ij", unitv, lay.shear_y)],
-                        axis=-1) * (params.poisson_frac * g)[..., None]
-        # negative rim: a normal load at j pulls the skin around it, whose taxels read -rim_frac N per N
-        # (Gaussian weights over the same module, self excluded) while j reads that much more, so
-        # the module's summed normal reading is unchanged (a sharpening, zero-sum kernel)
-        ring = np.where(off, np.exp(-d2 / (2 * params.rim_sigma_m ** 2)), 0.0)
-        cs = ring.sum(axis=0, keepdims=True)
-        rim = params.rim_frac * np.divide(ring, cs, out=np.zeros_like(ring), where=cs > 0)
+        spread, pois, rim = neighbour_maps(diff, same, params.spread_frac, params.spread_sigma_m,
+                                           params.poisson_frac, params.poisson_sigma_m, params.rim_frac,
+                                           params.rim_sigma_m, axes=(lay.shear_x, lay.shear_y))
         t = cls(params=params, spec=spec, baseline=baseline, sensitivity=sens, nominal_sensitivity=nom,
                 coupling=coup, spread=spread, poisson=pois, rim=rim)
         t.reset(seed=seed)
@@ -336,9 +378,7 @@ class Transducer:
         reads exactly 0 (the play operator clips its state to the band ``[0, 0]``), so an idle skin
         costs no arithmetic.
         """
-        f = forces_N if type(forces_N) is np.ndarray and forces_N.dtype == np.float64 else np.asarray(forces_N, float)
-        if f.shape != (N_TAXELS, 3):
-            raise ValueError(f"forces_N must be (368, 3), got {f.shape}")
+        f = _checked_forces(forces_N)
         if not f.any():
             self.state.hyst = np.zeros((N_TAXELS, 3))
             return self.state.hyst, False
@@ -382,16 +422,8 @@ class Transducer:
             for size in sorted(set(sizes.tolist())):
                 maps = []
                 for idx in (idx for idx in members if len(idx) == size):
-                    S = self.spread[np.ix_(idx, idx)]  # (m, m)
-                    PS = np.einsum("ija,jk->aik", self.poisson[np.ix_(idx, idx)], S)  # (2, m, m): shear from normals
-                    V = np.zeros((len(idx), 3, len(idx), 3))  # V[i, a, k, b]: reading i, axis a per force k, axis b
-                    for ax in range(3):
-                        V[:, ax, :, ax] = S
-                    V[:, 0, :, 2] += PS[0]
-                    V[:, 1, :, 2] += PS[1]
-                    if self.rim is not None:  # zero-sum: the ring's negative reading moves to the loaded taxel
-                        R = self.rim[np.ix_(idx, idx)]
-                        V[:, 2, :, 2] += np.diag(R.sum(axis=0)) - R
+                    V = block_map(self.spread[np.ix_(idx, idx)], self.poisson[np.ix_(idx, idx)],
+                                  None if self.rim is None else self.rim[np.ix_(idx, idx)])
                     A = np.einsum("ica,iakb->ickb", self.coupling[idx], V) * self.sensitivity[idx][:, :, None, None]
                     maps.append(A.reshape(3 * size, 3 * size))
                 end = start + 3 * size * len(maps)
@@ -417,9 +449,10 @@ class Transducer:
                     return maps[b][np.ix_(order, order)]
         raise ValueError("taxels are not exactly one block of the transducer")
 
-    def _kernel_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _kernel_maps(self) -> tuple[np.ndarray, ...]:
         """:meth:`_blocks` for :func:`kernels.transduce_sample`: ``perm3`` (1104,), ``blocks`` (nb, 3)
-        int64 (start in the grouped order, 3 m, start in ``maps``) and the flat maps (cached with them)."""
+        int64 (start in the grouped order, 3 m, start in ``maps``), the flat maps, and the flat
+        baseline and nominal sensitivity (1104,) (cached with them)."""
         blk = self._blk_cache or self._blocks()
         hit = getattr(self, "_kern_cache", None)
         if hit is None or hit[0] is not blk:
@@ -430,11 +463,11 @@ class Transducer:
                     rows.append((s + b * d, d, off))
                     off += d * d
                 flat.append(maps.reshape(-1))
-            self._base_flat = np.ascontiguousarray(self.baseline, dtype=float).reshape(-1)
-            self._nom_flat = np.ascontiguousarray(self.nominal_sensitivity, dtype=float).reshape(-1)
             hit = self._kern_cache = (blk, np.ascontiguousarray(perm3, dtype=np.int64),
-                                      np.array(rows, np.int64).reshape(-1, 3), np.ascontiguousarray(np.concatenate(flat)))
-        return hit[1], hit[2], hit[3]
+                                      np.array(rows, np.int64).reshape(-1, 3), np.ascontiguousarray(np.concatenate(flat)),
+                                      np.ascontiguousarray(self.baseline, dtype=float).reshape(-1),
+                                      np.ascontiguousarray(self.nominal_sensitivity, dtype=float).reshape(-1))
+        return hit[1:]
 
     def forward(self, forces_N: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """(368, 3) N in taxel frames -> (368, 3) uint16 raw counts (server order) at time ``t_s`` s
@@ -451,10 +484,7 @@ class Transducer:
         """
         compiled = self._use_kernels()
         if compiled:  # the array work is one compiled call below (an unloaded skin included)
-            f = forces_N if type(forces_N) is np.ndarray and forces_N.dtype == np.float64 else np.asarray(forces_N,
-                                                                                                         float)
-            if f.shape != (N_TAXELS, 3):
-                raise ValueError(f"forces_N must be (368, 3), got {f.shape}")
+            f = _checked_forces(forces_N)
         else:
             y, loaded = self._transduce(forces_N)
         st = self.state
@@ -474,12 +504,12 @@ class Transducer:
         ah.i = i + 1
         st.drift = ah.drift[i]
         if compiled:  # unloaded, the play operator's state is 0 and the reading is the rest reading
-            perm3, blocks, maps = self._kernel_maps()
+            perm3, blocks, maps, base, nom = self._kernel_maps()
             y = np.empty((N_TAXELS, 3))
             counts, newtons = np.empty((N_TAXELS, 3), np.uint16), np.empty((N_TAXELS, 3))
             kernels.transduce_sample(np.ascontiguousarray(f).reshape(-1), perm3, blocks, maps,
                                      st.hyst.reshape(-1), 0.5 * self.params.hysteresis_frac, ah.rest[i].reshape(-1),
-                                     self._base_flat, self._nom_flat, y.reshape(-1), counts.reshape(-1),
+                                     base, nom, y.reshape(-1), counts.reshape(-1),
                                      newtons.reshape(-1))
             st.hyst = y
             return counts, newtons
@@ -505,12 +535,11 @@ class Transducer:
         if self._use_kernels():
             a, s = self._drift_step(dt_s) if dt_s > 0 else (1.0, np.zeros(3))
             B = len(ah.noise)
-            self._kernel_maps()
             kernels.predict_block(ah.bits.reshape(B, -1), ah.noise.reshape(B, -1), ah.drift.reshape(B, -1),
                                   ah.rest.reshape(B, -1), i, np.ascontiguousarray(self.state.drift).reshape(-1), a,
                                   s * UNIFORM_SCALE, s * (UNIFORM_SCALE * UNIFORM_MID),
                                   np.array([prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB]),
-                                  self._base_flat, dt_s > 0)
+                                  self._kernel_maps()[3], dt_s > 0)
             ah.dt, ah.idle_at, ah.idle_end = dt_s, 0, 0
             return
         if dt_s > 0:
