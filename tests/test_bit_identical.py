@@ -3,8 +3,8 @@
 Each case runs the README's main command on a short episode (a rigid and a soft object, seed 0,
 the scripted demonstrator) and compares ``tools/trial_fingerprint.py`` of the trial file with the
 SHA-256 recorded for it: every array but the host clock, every attribute but the creation time and
-the version (see that script). A change that moves one bit of physics, tactile emulation,
-demonstrator or file content fails here; if the change is meant to alter behaviour, record the new
+the version, the demonstrator's decision log but not its settings as recorded (see that script). A
+change that moves one bit of physics, tactile emulation, demonstrator or file content fails here; if the change is meant to alter behaviour, record the new
 fingerprints (``python tools/trial_fingerprint.py TRIAL.h5``) and say why in the commit.
 
 Floating point can differ between CPUs and library builds, so the fingerprints hold for the
@@ -27,9 +27,9 @@ TOOLS = Path(__file__).resolve().parents[1] / "tools"
 PLATFORM = ("2.4.6", "3.2.7", "x86_64", "3.11")
 CASES = {
     "corrugated_box": (["--ticks", "200"],
-                       "afa8f472f549e428242cbed40dad1bc9b5a3eb7ed0672e6c09812f907f61a191"),
+                       "63b120fe256c1e434985193807757a8464085d8efc90f0be65c1ff976a067b6a"),
     "sponge": (["--ticks", "100", "--no-eval"],
-               "051e5f7612b2bd1b0f6ede8087978a9983f0473a85a1ecb41205dc62a1dd6f60"),
+               "2a3f120e29ab57d45fabf434bf1982916ab86b9ee5dbfe39b699688a43f9c38a"),
 }
 
 

@@ -7,7 +7,9 @@ Reads the HDF5 file with h5py only, so the fingerprint does not depend on the la
   and raw C-order bytes;
 * every attribute of every group and dataset except ``created_utc`` (wall-clock time),
   ``twin_version`` and the checksums that cover them (``attrs_crc32``): path, name and value
-  (JSON-valued attributes are parsed and re-serialised with sorted keys).
+  (JSON-valued attributes are parsed and re-serialised with sorted keys), ``extra_json`` without
+  its ``controller_config``: the controller's settings as recorded (their layout may change while
+  the trial stays the same; what they do shows in the arrays and in the decision log).
 
 The HDF5 container bytes (chunk layout, user-block seal, creation time) are not compared.
 
@@ -26,16 +28,20 @@ import numpy as np
 
 SKIP_DATASETS = {"/wall_time_s"}
 SKIP_ATTRS = {"created_utc", "twin_version", "attrs_crc32"}
+SKIP_EXTRA = {"controller_config"}  # keys of the root's extra_json left out
 
 
-def _attr_text(value) -> str:
+def _attr_text(key: str, value) -> str:
     if isinstance(value, bytes):
         value = value.decode("utf-8")
     if isinstance(value, str):
         try:
-            return json.dumps(json.loads(value), sort_keys=True)
+            data = json.loads(value)
         except ValueError:
             return value
+        if key == "extra_json" and isinstance(data, dict):
+            data = {k: v for k, v in data.items() if k not in SKIP_EXTRA}
+        return json.dumps(data, sort_keys=True)
     arr = np.asarray(value)
     return f"{arr.dtype.str}{arr.shape}{arr.tobytes().hex()}"
 
@@ -53,7 +59,7 @@ def fingerprint(path) -> str:
                 h.update(data.tobytes())
             for key in sorted(obj.attrs):
                 if key not in SKIP_ATTRS:
-                    h.update(f"A {name} {key} {_attr_text(obj.attrs[key])}\n".encode())
+                    h.update(f"A {name} {key} {_attr_text(key, obj.attrs[key])}\n".encode())
     return h.hexdigest()
 
 
