@@ -10,7 +10,7 @@ import pytest
 
 from twin.cli import main
 
-DEMO_TYPO = "max_align_pull = 2\n"  # DemoConfig has max_align_pulls
+DEMO_TYPO = "max_align_pull = 2\n"  # a typo of a flat key (max_align_pulls, DemoConfig's [align] max_pulls)
 
 # (argv, words the one stderr line must contain). Files named here are made by ``_workdir``:
 # rest.json (a file), trial.h5 (an empty file), typo.toml (a demo config with an unknown key).

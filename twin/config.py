@@ -13,7 +13,9 @@ Usage::
 Nested dataclasses map to TOML tables; tuples/lists map to arrays. A field's type decides the
 conversion (int, float, str, bool, tuple, list, Optional, nested dataclass). Unknown keys are
 errors (a typo must not silently fall back to a default). A dataclass may define
-``validate(self) -> None`` raising ValueError; its message is reported with the file.
+``validate(self) -> None`` raising ValueError; its message is reported with the file. It may also
+define a classmethod ``migrate(data: dict) -> dict`` that moves the keys of an older layout of its
+fields into the current one before they are read (ValueError: reported like ``validate``'s).
 """
 from __future__ import annotations
 
@@ -110,6 +112,12 @@ def _known_fields(unknown: set[str], fields: dict) -> str:
 
 
 def _from_dict(cls: type[T], data: dict, where: str) -> T:
+    migrate = getattr(cls, "migrate", None)
+    if callable(migrate):
+        try:
+            data = migrate(data)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = set(data) - set(fields)

@@ -7,23 +7,48 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from twin.config import load_config, save_config
-from twin.control.demo import HOOK_FINGERS, TICK_S, DemoConfig, ScriptedDemonstrator, object_yaw_deg
+from twin.config import ConfigError, config_from_dict, config_to_dict, load_config, save_config
+from twin.control.demo import (FLAT_KEYS, HOOK_FINGERS, TICK_S, DemoConfig, DragConfig, GraspConfig, LeaderConfig,
+                               PullConfig, ScriptedDemonstrator, SoftConfig, object_yaw_deg)
 from twin.control.evaluate import axis_error_deg, object_palm_distance_m
 from twin.orchestrate.tasks import evaluate_sim_trial, run_sim_trial
 
 
 def test_config_round_trip_and_validation(tmp_path):
-    cfg = DemoConfig(drag_pulls=3, soft_lead_scale=0.5)
+    cfg = DemoConfig(drag=DragConfig(pulls=3), soft=SoftConfig(lead_scale=0.5))
     save_config(cfg, tmp_path / "demo.toml")
+    assert "[drag]\npulls = 3\n" in (tmp_path / "demo.toml").read_text()
     assert load_config(DemoConfig, tmp_path / "demo.toml") == cfg
-    with pytest.raises(ValueError):
-        DemoConfig(soft_lead_scale=0.0).validate()
-    for bad in ({"fence_pulls": -1}, {"high_hook_m": 0.0}, {"off_centre_squeeze_m": -0.01}):
-        with pytest.raises(ValueError):
-            DemoConfig(**bad).validate()
-    with pytest.raises(ValueError):
-        DemoConfig(soft_grasp_scale=0.0).validate()
+    for table, name, value in (("soft", "lead_scale", 0.0), ("align", "fence_pulls", -1), ("pull", "high_hook_m", 0.0),
+                               ("grasp", "off_centre_squeeze_m", -0.01), ("soft", "grasp_scale", 0.0),
+                               ("leader", "max_vel_rad_s", -1.0), ("touch", "lower_ticks", 0)):
+        with pytest.raises(ConfigError, match=f"demo.toml.{table}: {name}"):
+            config_from_dict(DemoConfig, {table: {name: value}}, "demo.toml")
+
+
+def test_the_flat_layout_of_earlier_trial_files_is_read(tmp_path):
+    # every flat key lands on its field: a flat file of non-default values loads as the table layout
+    cfg = config_to_dict(DemoConfig())
+    flat, nested = {}, {}
+    for old, new in FLAT_KEYS.items():
+        table, name = new.split(".")
+        v = cfg[table][name]
+        v = (not v) if isinstance(v, bool) else v + 1 if isinstance(v, int) else v * 1.01 + 0.001 \
+            if isinstance(v, float) else v
+        flat[old] = v
+        nested.setdefault(table, {})[name] = v
+    assert config_from_dict(DemoConfig, flat | {"palm_pose_is_inertial": False}) == config_from_dict(DemoConfig, nested)
+    (tmp_path / "flat.toml").write_text("max_align_pulls = 2\nsettle_max_ticks = 0\n[grasp]\nboost_max = 1.2\n")
+    c = load_config(DemoConfig, tmp_path / "flat.toml")
+    assert (c.align.max_pulls, c.drag.settle_max_ticks, c.grasp.boost_max) == (2, 0, 1.2)
+    assert c.pull == PullConfig() and c.leader == LeaderConfig()
+    for bad, words in (({"max_align_pull": 2}, ("demo.toml", "'max_align_pull'", "max_align_pulls", "align.max_pulls")),
+                       ({"drag_pulls": 1, "drag": {"pulls": 2}}, ("demo.toml", "drag_pulls and drag.pulls")),
+                       ({"palm_pose_is_inertial": True}, ("demo.toml", "palm_pose_is_inertial", "removed")),
+                       ({"align": {"max_pull": 1}}, ("demo.toml.align", "'max_pull'", "max_pulls"))):
+        with pytest.raises(ConfigError) as err:
+            config_from_dict(DemoConfig, bad, "demo.toml")
+        assert all(w in str(err.value) for w in words), (bad, str(err.value))
 
 
 def test_object_yaw_and_in_plane_axis_error():
@@ -79,14 +104,14 @@ def test_demonstrator_is_deterministic_for_the_same_observations(hand):
 
 
 def assert_leader_bounded(leader_rad: np.ndarray, cfg: DemoConfig) -> None:
-    """(T, 16) leader commands move at most ``leader_max_vel_rad_s`` and accelerate at most
-    ``leader_max_acc_rad_s2`` per joint (the first command starts from rest)."""
+    """(T, 16) leader commands move at most ``leader.max_vel_rad_s`` and accelerate at most
+    ``leader.max_acc_rad_s2`` per joint (the first command starts from rest)."""
     q = np.asarray(leader_rad, np.float64)
     eps = np.finfo(leader_rad.dtype).eps * max(1.0, float(np.abs(q).max()))  # a trial file stores float32
     v = np.diff(q, axis=0) / TICK_S
     a = np.diff(v, axis=0) / TICK_S
-    assert np.abs(v).max() <= cfg.leader_max_vel_rad_s + 2 * eps / TICK_S, np.abs(v).max()
-    assert np.abs(a).max() <= cfg.leader_max_acc_rad_s2 + 4 * eps / TICK_S ** 2, np.abs(a).max()
+    assert np.abs(v).max() <= cfg.leader.max_vel_rad_s + 2 * eps / TICK_S, np.abs(v).max()
+    assert np.abs(a).max() <= cfg.leader.max_acc_rad_s2 + 4 * eps / TICK_S ** 2, np.abs(a).max()
 
 
 def test_the_leader_moves_like_a_hand_toward_a_far_target(hand):
@@ -100,8 +125,8 @@ def test_the_leader_moves_like_a_hand_toward_a_far_target(hand):
     np.testing.assert_allclose(out[-1], target, atol=1e-12)
     assert (np.abs(out - q0) <= np.abs(target - q0) + 1e-12).all()  # never past the target
     v = np.abs(np.diff(out, axis=0)).max(axis=1) / TICK_S
-    assert v.max() == pytest.approx(cfg.leader_max_vel_rad_s)  # full speed on the way
-    unbounded = ScriptedDemonstrator(hand, DemoConfig(leader_max_vel_rad_s=0.0, leader_max_acc_rad_s2=0.0))
+    assert v.max() == pytest.approx(cfg.leader.max_vel_rad_s)  # full speed on the way
+    unbounded = ScriptedDemonstrator(hand, DemoConfig(leader=LeaderConfig(0.0, 0.0)))
     np.testing.assert_array_equal(unbounded._smooth(target, q0), target)  # 0 = unbounded: the plan as it is
 
 
@@ -126,12 +151,12 @@ def test_early_table_retract_fails():
     assert not s["held"] and not s["success"], s
 
 
-UNBOUNDED = {"leader_max_vel_rad_s": 0.0, "leader_max_acc_rad_s2": 0.0}  # the leader exactly as planned
+UNBOUNDED = {"leader": {"max_vel_rad_s": 0.0, "max_acc_rad_s2": 0.0}}  # the leader exactly as planned
 
 
 @contextmanager
 def _demo_episode(obj: str, yaw_deg: float | None, seed: int, ticks: int, **config):
-    """The demonstrator (``DemoConfig(**config)``) run for ``ticks`` on a sim scene; yields (backend, controller,
+    """The demonstrator (``config``: DemoConfig tables) run for ``ticks`` on a sim scene; yields (backend, controller,
     episode result) with the backend still open. The leader follows the plan unbounded unless ``config`` says
     otherwise: these tests check the plan's mechanisms, on scenes where they show."""
     config = {**UNBOUNDED, **config}
@@ -140,7 +165,7 @@ def _demo_episode(obj: str, yaw_deg: float | None, seed: int, ticks: int, **conf
     from twin.orchestrate.tasks import build_scene
 
     with SimBackend() as b:
-        ctrl = ScriptedDemonstrator(b.spec, DemoConfig(**config))
+        ctrl = ScriptedDemonstrator(b.spec, config_from_dict(DemoConfig, config))
         yield b, ctrl, run_episode(b, ctrl, ticks, seed=seed, scene=build_scene(obj, yaw_deg, seed))
 
 
@@ -159,10 +184,10 @@ def test_box_at_45_is_turned_toward_the_palm_axis():
 @pytest.mark.slow
 def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
     # the near end lies on the thumb's side: the waiting thumb pushes it out while the ring/middle finger pulls
-    # the far end in; a still thumb (couple_push_m = 0) lets the pulls turn the bag about its near end, slower
+    # the far end in; a still thumb (align.couple_push_m = 0) lets the pulls turn the bag about its near end, slower
     err = {}
     for push in (0.015, 0.0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, couple_push_m=push, fence_pulls=0) as (b, ctrl, _):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, align={"couple_push_m": push, "fence_pulls": 0}) as (b, ctrl, _):
             err[push] = abs(object_yaw_deg(b.observe().privileged.object_pose[3:]) - 90.0)
         notes = [note for _, _, note in ctrl.log]
         assert any("the thumb pushes the near end" in n for n in notes) == (push > 0), notes
@@ -175,7 +200,7 @@ def test_soft_bag_at_135_is_turned_about_a_finger_fence():
     # near end out, so the bag turns about the fence point; the couple pull (fence off) turns it far less
     turn = {}
     for fence in (1, 0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, fence_pulls=fence) as (_, ctrl, ep):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, align={"fence_pulls": fence}) as (_, ctrl, ep):
             yaw = [object_yaw_deg(p[3:]) for p in ep.trial.sim.object_pose]
         t0, first = next((t, n) for t, _, n in ctrl.log if n.startswith("align pull"))
         assert ("holds; the thumb pushes the near end" in first) == bool(fence), ctrl.log
@@ -190,12 +215,12 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
     # the thumb; after the wait the pull brings the near face onto the thumb.
     gap = {}
     for wait in (20, 0):
-        with _demo_episode("sponge", None, 3, 240, settle_max_ticks=wait) as (_, ctrl, _):
+        with _demo_episode("sponge", None, 3, 240, drag={"settle_max_ticks": wait}) as (_, ctrl, _):
             pinch = [n for _, _, n in ctrl.log if n.startswith("pinch")]
             assert pinch, ctrl.log
             gap[wait] = float(re.search(r"near face (-?[0-9.]+) m", pinch[0]).group(1)) - float(ctrl._stop[0])
             assert any(s.tag == "wait" for s in ctrl.segments) == (wait > 0)
-    free = DemoConfig().thumb_gap_m  # thumb tip centre behind a near face it just touches
+    free = DemoConfig().thumb.gap_m  # thumb tip centre behind a near face it just touches
     assert gap[20] <= free + 0.006 < free + 0.01 <= gap[0], gap
 
 
@@ -207,11 +232,11 @@ def test_a_short_object_is_squeezed_level():
     # and it is held
     tip_z, ok = {}, {}
     for lift in (0.0, 0.01):
-        with _demo_episode("sponge", None, 4, 630, short_finger_lift_m=lift) as (b, ctrl, ep):
+        with _demo_episode("sponge", None, 4, 630, grasp={"short_finger_lift_m": lift}) as (b, ctrl, ep):
             q = np.asarray(b.observe().joint_pos_rad)
             tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in HOOK_FINGERS) - ctrl.table_z
             ok[lift] = evaluate_sim_trial(b, ep.trial, "sponge")["success"]
-    assert DemoConfig().short_finger_lift_m == 0.0
+    assert GraspConfig().short_finger_lift_m == 0.0
     assert tip_z[0.0] < 0.04 < 0.045 < tip_z[0.01], tip_z
     assert ok[0.0], ok
 
@@ -222,11 +247,11 @@ def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
     # to the centre line then put the pinch off to tick 605, its squeeze still ramping in when the trial ended
     with _demo_episode("pet_bottle_bag", 45.0, 3, 630) as (_, ctrl, _):
         c = ctrl.config
-    late = [(t, n) for t, _, n in ctrl.log if t >= c.grasp_deadline_tick]
+    late = [(t, n) for t, _, n in ctrl.log if t >= c.grasp.deadline_tick]
     assert any(n.startswith("pinch") for _, n in late), ctrl.log
     assert not any(n.startswith("thumb backstop") for _, n in late), late
     pinch_tick = next(t for t, n in late if n.startswith("pinch"))
-    assert pinch_tick + round(c.squeeze_ticks * c.soft_time_scale) <= 600, late
+    assert pinch_tick + round(c.grasp.squeeze_ticks * c.soft.time_scale) <= 600, late
 
 
 @pytest.mark.slow
@@ -238,7 +263,7 @@ def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
     # (x 0.042 against 0.037 m for the bag, 0.038 against 0.020 m for the box) and held
     ok, x_pinch = {}, {}
     for x_min in (0.05, None):
-        trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"grasp_min_x_m": x_min, **UNBOUNDED}})
+        trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"drag": {"push_out_min_x_m": x_min}, **UNBOUNDED}})
         ok[x_min] = trial.meta.success["success"]
         log = trial.meta.extra["controller_log"]
         assert any("the thumb pushes it" in n for _, _, n in log) == (x_min is not None), log
@@ -260,11 +285,12 @@ def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
     rigid = tmp_path / "pet_bottle_bag_rigid.toml"
     text = asset_path("objects", "pet_bottle_bag.toml").read_text()
     rigid.write_text(text.split("[soft_params]")[0].replace("soft = true", "soft = false"))
-    cfg = dict(touch_finger_rad=(0.2, 0.05, 0.0), near_end_stop_deg=0.0, thumb_push_m=0.0, max_align_pulls=1)
+    cfg = {"touch": {"finger_rad": [0.2, 0.05, 0.0]}, "thumb": {"near_end_deg": 0.0},
+           "align": {"thumb_push_m": 0.0, "max_pulls": 1}}
     turn = {}
     for name in ("pet_bottle_bag", str(rigid)):
         with SimBackend() as b:
-            ctrl = ScriptedDemonstrator(b.spec, DemoConfig(**cfg))
+            ctrl = ScriptedDemonstrator(b.spec, config_from_dict(DemoConfig, cfg))
             yaws = {}
 
             def on_tick(k, obs, cmd):
@@ -282,14 +308,17 @@ def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
 def test_search_variants_are_reproducible_and_leave_the_first_try_as_given():
     from twin.orchestrate.tasks import VARIANT_FIELDS, VARIANT_SPREAD, demo_variant
 
-    assert demo_variant({"lead_rad": 0.3}, 0, 7) == {"lead_rad": 0.3}
-    v = demo_variant({"lead_rad": 0.3}, 1, 7)
-    assert v == demo_variant({"lead_rad": 0.3}, 1, 7) != demo_variant({"lead_rad": 0.3}, 1, 8)
-    base = DemoConfig(lead_rad=0.3)
-    for name in VARIANT_FIELDS:
-        ratio = v[name] / getattr(base, name)
-        assert 1 - VARIANT_SPREAD <= ratio <= 1 + VARIANT_SPREAD and ratio != 1.0, (name, ratio)
-    DemoConfig(**v).validate()
+    given = {"pull": {"lead_rad": 0.3}, "drag": {"pulls": 1}}
+    assert demo_variant(given, 0, 7) == given
+    v = demo_variant(given, 1, 7)
+    assert v == demo_variant(given, 1, 7) != demo_variant(given, 1, 8)
+    assert demo_variant({"lead_rad": 0.3, "drag_pulls": 1}, 1, 7) == v  # the flat layout: the same variant
+    base = config_to_dict(DemoConfig(pull=PullConfig(lead_rad=0.3)))
+    for path in VARIANT_FIELDS:
+        table, name = path.split(".")
+        ratio = v[table][name] / base[table][name]
+        assert 1 - VARIANT_SPREAD <= ratio <= 1 + VARIANT_SPREAD and ratio != 1.0, (path, ratio)
+    assert config_from_dict(DemoConfig, v).drag.pulls == 1
 
 
 def test_a_search_reruns_a_failed_scene_and_the_trial_file_lists_the_attempts(tmp_path):
@@ -302,8 +331,9 @@ def test_a_search_reruns_a_failed_scene_and_the_trial_file_lists_the_attempts(tm
     meta = read_meta(tmp_path / task.filename())
     tries = meta.extra["demo_attempts"]
     assert [(t["attempt"], t["success"]) for t in tries] == [(0, False), (1, False)]
-    assert tries[0]["demo"] == {} and tries[1]["demo"] == pytest.approx(demo_variant(None, 1, 3))
-    assert meta.extra["controller_config"]["lead_rad"] == pytest.approx(tries[1]["demo"]["lead_rad"])  # the last run
+    assert tries[0]["demo"] == {} and tries[1]["demo"] == demo_variant(None, 1, 3)
+    last = meta.extra["controller_config"]["pull"]["lead_rad"]
+    assert last == pytest.approx(tries[1]["demo"]["pull"]["lead_rad"])  # the last run
     assert not meta.success["success"]
     with pytest.raises(ValueError, match="attempts"):
         run_sim_trial("corrugated_box", 90.0, 3, "hold", ticks=2, options={"attempts": 2})

@@ -12,32 +12,33 @@ def _touched_tick(trial) -> int:
 
 
 def test_run_uses_the_demo_config_and_records_it(tmp_path, twin_cli):
-    (tmp_path / "demo.toml").write_text("touch_start_tick = 2\nmax_align_pulls = 1\n")
+    (tmp_path / "demo.toml").write_text("[touch]\nstart_tick = 2\n\n[align]\nmax_pulls = 1\n")
     twin_cli("run", "--object", "corrugated_box", "--orientation", "45", "--ticks", "45", "--no-eval",
              "--out", "a.h5", cwd=tmp_path)
     twin_cli("run", "--object", "corrugated_box", "--orientation", "45", "--ticks", "45", "--no-eval",
              "--out", "b.h5", "--demo-config", "demo.toml", cwd=tmp_path)
     a, b = read_trial(tmp_path / "a.h5"), read_trial(tmp_path / "b.h5")
-    assert a.meta.extra["controller_config"]["touch_start_tick"] == DemoConfig().touch_start_tick == 4
-    assert b.meta.extra["controller_config"]["touch_start_tick"] == 2
-    assert b.meta.extra["controller_config"]["max_align_pulls"] == 1
-    assert b.meta.extra["controller_config"]["drag_pulls"] == DemoConfig().drag_pulls  # the rest: defaults
+    ca, cb = a.meta.extra["controller_config"], b.meta.extra["controller_config"]
+    assert ca["touch"]["start_tick"] == DemoConfig().touch.start_tick == 4
+    assert cb["touch"]["start_tick"] == 2 and cb["align"]["max_pulls"] == 1
+    assert cb["drag"]["pulls"] == DemoConfig().drag.pulls  # the rest: defaults
     # the touch starts 2 ticks earlier, so the demonstrator's log says it touched 2 ticks earlier
     assert _touched_tick(a) - _touched_tick(b) == 2
 
 
 def test_eval_saves_the_demo_config_next_to_its_tables(tmp_path, twin_cli):
-    (tmp_path / "demo.toml").write_text("settle_max_ticks = 0\n")
+    (tmp_path / "demo.toml").write_text("settle_max_ticks = 0\n")  # the flat layout of earlier files
     twin_cli("eval", "--objects", "stuffed_apple", "--seeds", "1", "--ticks", "5", "--demo-config", "demo.toml",
              "--out", "ev", cwd=tmp_path)
     saved = load_config(DemoConfig, tmp_path / "ev" / "demo_config.toml")
-    assert saved.settle_max_ticks == 0 and saved.drag_pulls == DemoConfig().drag_pulls
+    assert saved.drag.settle_max_ticks == 0 and saved.drag.pulls == DemoConfig().drag.pulls
+    assert "[drag]" in (tmp_path / "ev" / "demo_config.toml").read_text()  # saved in the table layout
     (trial_file,) = (tmp_path / "ev" / "trials").glob("*.h5")
-    assert read_trial(trial_file).meta.extra["controller_config"]["settle_max_ticks"] == 0
+    assert read_trial(trial_file).meta.extra["controller_config"]["drag"]["settle_max_ticks"] == 0
 
 
 def test_collect_keeps_trials_of_another_demo_config_apart(tmp_path, twin_cli):
-    (tmp_path / "demo.toml").write_text("drag_pulls = 1\n")
+    (tmp_path / "demo.toml").write_text("[drag]\npulls = 1\n")
     plain = twin_cli("collect", "--objects", "sponge", "--out", "c", "--dry-run", cwd=tmp_path).stdout.split()
     tuned = twin_cli("collect", "--objects", "sponge", "--out", "c", "--dry-run", "--demo-config", "demo.toml",
                      cwd=tmp_path).stdout.split()
@@ -45,9 +46,9 @@ def test_collect_keeps_trials_of_another_demo_config_apart(tmp_path, twin_cli):
 
 
 def test_a_bad_demo_config_is_one_error_naming_the_file_and_field(tmp_path, twin_cli):
-    cases = {"neg.toml": ("max_align_pulls = -1\n", "max_align_pulls"),
-             "typo.toml": ("max_align_pull = 2\n", "max_align_pull"),
-             "type.toml": ('drag_pulls = "two"\n', "drag_pulls")}
+    cases = {"neg.toml": ("[align]\nmax_pulls = -1\n", "max_pulls"),
+             "typo.toml": ("max_align_pull = 2\n", "max_align_pull"),  # a flat key misspelt
+             "type.toml": ('[drag]\npulls = "two"\n', "pulls")}
     for name, (text, field) in cases.items():
         (tmp_path / name).write_text(text)
         for verb in (["run", "--ticks", "5"], ["eval", "--seeds", "1", "--ticks", "5", "--out", "ev"],

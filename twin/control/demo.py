@@ -10,7 +10,7 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    lift them again (the paper's "the hand touches the object by lowering its fingers ... then
    moves up"). The thumb stays swung out.
 2. ``align``  - long objects only, closed loop on the object yaw: while |yaw - 90°| > tolerance
-   (and at most ``max_align_pulls`` times) one finger reaches over the object along a straight
+   (and at most ``align.max_pulls`` times) one finger reaches over the object along a straight
    tip path, hooks behind its far long face as near the far end as it can reach, and pulls
    perpendicular to the object's axis. The finger with the longest lever wins, ties going to the
    paper's choice (yaw < 90°: index, yaw > 90°: ring ("little"), near 90°: middle). A far-end pull
@@ -19,14 +19,14 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    the thumb's side (yaw > 90°) the thumb waits behind it, placed there before the touch; for a soft
    object it also pushes that end out during each pull, a couple that turns the object about its
    centre (the soft bag, turned about its near end, ends under the palm). The first such pull on a
-   soft object is a fence push (``fence_pulls``): the finger only holds behind the far face, stiffly,
+   soft object is a fence push (``align.fence_pulls``): the finger only holds behind the far face, stiffly,
    while the thumb pushes the near end out, so the object turns about the fence point; the pulls
-   after it shorten with the remaining error (``fine_pull_deg``). An alignment pull for which no finger
-   reaches behind the far face at ``hook_height_m`` hooks higher (``high_hook_m``), which reaches further.
+   after it shorten with the remaining error (``align.fine_pull_deg``). An alignment pull for which no finger
+   reaches behind the far face at ``pull.hook_height_m`` hooks higher (``pull.high_hook_m``), which reaches further.
 3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
    that waited behind the near end first moves to the object's centre line); index + middle + ring
-   hook the far face together and pull the object onto it (``drag_pulls`` at most; none if it is
-   already there; the final, hooking one starts by ``grasp_deadline_tick``); the three tips form a
+   hook the far face together and pull the object onto it (``drag.pulls`` at most; none if it is
+   already there; the final, hooking one starts by ``grasp.deadline_tick``); the three tips form a
    straight edge that squares the face. A soft object is first left to come to rest: released, it
    springs back, and a pull planned on where it was lands on it. One dragged too near the wrist is
    pushed back out by the thumb before the final pull (pinched there, the bag dropped).
@@ -39,32 +39,33 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
 
 The thumb hangs below the palm: swung in high, its distal link passes ~3 cm below its tip, over
 the top of a tall object. So behind a near end, for tall objects and when it moves to the centre
-line, it comes in low along a line behind the near face (``thumb_entry_low``).
+line, it comes in low along a line behind the near face (``thumb.entry_low``).
 
-Soft objects use a smaller leader lead while pulling (weaker force: ``soft_lead_scale``) and slower
-motions (``soft_time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
-weak force"), but the full grasp squeeze (``soft_grasp_scale``, and a deeper finger overshoot,
-``off_centre_squeeze_m`` for a long one pinched off its centre): "in all cases, the object is firmly
+Soft objects use a smaller leader lead while pulling (weaker force: ``soft.lead_scale``) and slower
+motions (``soft.time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
+weak force"), but the full grasp squeeze (``soft.grasp_scale``, and a deeper finger overshoot,
+``grasp.off_centre_squeeze_m`` for a long one pinched off its centre): "in all cases, the object is firmly
 grasped by all fingers".
 
 The leader moves as a person's hand in a data glove does (the paper's leader): whatever the plan asks,
-each joint of the command moves at most ``leader_max_vel_rad_s`` (4 rad/s) and changes speed by at
-most ``leader_max_acc_rad_s2`` (40 rad/s^2), braking to stop on its target. A plan's jumps (a pull's
-lead, the squeeze) become ramps of a few ticks that a model can learn to predict; before, the command
-jumped by up to 1 rad in one 20 Hz tick.
+each joint of the command moves at most ``leader.max_vel_rad_s`` (4 rad/s) and changes speed by at
+most ``leader.max_acc_rad_s2`` (40 rad/s^2), braking to stop on its target. A plan's jumps (a pull's
+lead, the squeeze) become ramps of a few ticks that a model can learn to predict.
+
+The settings are ``DemoConfig``, one table per phase or part: ``touch``, ``pull`` (one hooked pull, in the
+align and drag phases alike), ``align``, ``thumb`` (the backstop and the pinch's opposing digit), ``drag``,
+``grasp``, ``soft`` and ``leader``.
 
 Deterministic: the output is a function of the observation sequence and ``reset(info)`` only.
 Never imports PyBullet.
 """
 from __future__ import annotations
 
+import difflib
 import math
-import xml.etree.ElementTree as ET
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from enum import Enum
-from functools import lru_cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -73,6 +74,7 @@ from twin.core.observation import Observation
 from twin.core.pose import quat_to_matrix
 from twin.hand.kinematics import TIP_LINKS, kinematics
 from twin.hand.spec import FINGER_JOINTS, HandSpec
+
 
 class Phase(str, Enum):
     """The demonstrator's phases, in order (a short object goes from touch straight to drag)."""
@@ -90,147 +92,310 @@ THUMB_IK_SEEDS = ((1.0, 0.6, 0.8, 0.8), (1.3, 0.3, 0.5, 0.5))  # swung-in thumb 
 
 
 @dataclass
-class DemoConfig:
-    """Phase timings (ticks at 20 Hz), geometry (m) and gains (rad) of the scripted demonstrator.
+class TouchConfig:
+    """Phase 1, ``[touch]``: lower the almost straight index/middle/ring fingers onto the object's top, hold,
+    lift them again. Times in ticks (20 Hz)."""
 
-    TOML-loadable with ``twin.config.load_config(DemoConfig, path)``.
-    """
+    start_tick: int = 4                  # the fingers straighten over the first ticks, then the touch begins
+    lower_ticks: int = 16
+    hold_ticks: int = 8
+    lift_ticks: int = 12
+    finger_rad: tuple[float, float, float] = (0.95, 0.25, 0.15)  # joints 1..3 of each finger: the target the
+                                         # lowered finger aims for (the object stops it)
+    lead_rad: float = 0.05               # leader lead per joint while touching (light: ~0.17 Nm per joint)
 
-    # --- touch (phase 1)
-    touch_start_tick: int = 4
-    touch_lower_ticks: int = 16
-    touch_hold_ticks: int = 8
-    touch_lift_ticks: int = 12
-    touch_finger_rad: tuple[float, float, float] = (0.95, 0.25, 0.15)  # j1..j3 target (stops on the object)
-    touch_lead_rad: float = 0.05         # leader lead while touching (light: ~0.17 Nm per joint)
-    # --- one pull (phases 2 and 3)
+    def validate(self) -> None:
+        _at_least_one(self, ("lower_ticks", "hold_ticks", "lift_ticks"))
+
+
+@dataclass
+class PullConfig:
+    """``[pull]``: one hooked pull, in the align and the drag phase alike: reach over the object, lower the
+    tip behind its far face, pull, release. Times in ticks (20 Hz), lengths in m."""
+
     reach_ticks: int = 10                # straight finger -> above the hook point
     lower_ticks: int = 8                 # -> hook point behind the far face
-    drag_ticks: int = 24                 # hook point -> drag end, along -x
+    pull_ticks: int = 24                 # hook point -> pull end
     release_ticks: int = 10              # lift the tip and straighten again
-    hook_clearance_m: float = 0.014      # fingertip-frame x behind the far face
-    hook_height_m: float = 0.03         # fingertip-frame z above the table top during the pull
-    pull_height_frac: float = 0.6        # ... but at most this fraction of the object's height
-    high_hook_m: float | None = 0.045    # an alignment pull where no finger reaches behind the far face at
+    hook_clearance_m: float = 0.014      # hook point (fingertip frame origin) behind the far face
+    hook_height_m: float = 0.03          # hook point above the table top
+    height_frac: float = 0.6             # ... but at most this fraction of the object's height
+    high_hook_m: float | None = 0.045    # an alignment pull for which no finger reaches behind the far face at
                                          # hook_height_m hooks this high instead (a finger reaches ~1.5 cm further at
-                                         # 4.5 cm than at 3 cm; None = off). Drag pulls keep hook_height_m
+                                         # 4.5 cm than at 3 cm; None = off); drag pulls keep hook_height_m
     high_hook_frac: float = 0.8          # ... but at most this fraction of the object's height
-    approach_height_m: float = 0.03      # extra height above the hook before lowering onto it
-    drag_end_x_m: float = 0.035          # fingertip x at the end of a pull (world, m), at the latest
-    object_stop_x_m: float = 0.015       # a drag pull ends when the object's near (-x) side would be here
-    align_pull_length_m: float = 0.04    # an alignment pull moves the hooked tip this far
-    max_reach_error_m: float = 0.006     # IK residual above which a hook is "not reachable"
-    # --- align (phase 2)
-    align_tol_deg: float = 6.0           # stop aligning when |yaw - 90°| <= this
-    middle_band_deg: float = 10.0        # |yaw - 90°| below this: middle finger pulls
-    max_align_pulls: int = 6
-    thumb_push_m: float = 0.035        # after an alignment pull the thumb pushes the near face out this far
-                                         # (where it reaches; 0 = off)
-    thumb_push_lever: tuple[float, float] = (0.3, 0.7)  # ... on the near face, this fraction of the half
-                                         # length from the centre (nearer the end its side knocks the end face)
+    approach_height_m: float = 0.03      # extra height above the hook point before lowering onto it
+    end_x_m: float = 0.035               # world x of the fingertip at the end of a drag pull, at the latest
+    object_stop_x_m: float = 0.015       # without a waiting thumb, a drag pull ends when the object's near (-x)
+                                         # side would be here (world x)
+    max_reach_error_m: float = 0.006     # IK residual above which a point is out of reach (fingers and thumb)
+    lead_rad: float = 0.35               # max leader-follower lead per joint while pulling (hard)
+
+    def validate(self) -> None:
+        _at_least_one(self, ("reach_ticks", "lower_ticks", "pull_ticks", "release_ticks"))
+        if self.lead_rad <= 0:
+            raise ValueError("lead_rad must be > 0")
+        if self.high_hook_m is not None and (self.high_hook_m <= 0 or not 0 < self.high_hook_frac <= 1):
+            raise ValueError("high_hook_m must be > 0 (or None) and high_hook_frac in (0, 1]")
+
+
+@dataclass
+class AlignConfig:
+    """Phase 2, ``[align]`` (long objects): far-end pulls that turn the object's axis toward 90°, the thumb
+    pushing its near face back out after each; on a soft object the thumb pushes the near end out during the
+    pull (a couple) or, first, holds the finger as a fence. Angles in deg (yaw - 90°), lengths in m."""
+
+    tol_deg: float = 6.0                 # aligned when |yaw - 90°| <= this
+    middle_band_deg: float = 10.0        # |yaw - 90°| below this: the middle finger is the preferred puller
+    max_pulls: int = 6
+    pull_length_m: float = 0.04          # an alignment pull moves the hooked tip this far
+    thumb_push_m: float = 0.035          # after a pull the thumb pushes the near face out this far, where it
+                                         # reaches (0 = off)
+    thumb_push_lever: tuple[float, float] = (0.3, 0.7)  # ... at this fraction of the half length from the centre
+                                         # toward the near end (nearer the end, its side knocks the end face)
     thumb_push_lever_thumb_side: tuple[float, float] = (-0.1, 0.1)  # ... when the near end is on the thumb's
                                          # side (yaw > 90°)
-    couple_push_m: float = 0.015         # ... and, for a soft object, pushes the near end this far out (+x) during
-                                         # each pull (0 = a still stop)
-    fence_pulls: int = 1                 # soft, thumb behind the near end: in the first this many alignment pulls the
-                                         # finger only holds behind the far face (a fence, at the full rigid-object
-                                         # lead) while the thumb pushes the near end out to fence_push_max_x_m: a turn
-                                         # about the fence point, not about the near end (0 = off)
-    fence_push_max_x_m: float = 0.015    # ... (world x) as far as the thumb reaches
+    couple_push_m: float = 0.015         # soft object, thumb behind the near end: the thumb pushes that end this
+                                         # far out (+x) during each pull (0 = a still stop)
+    fence_pulls: int = 1                 # ... and in the first this many pulls the finger only holds behind the far
+                                         # face (a fence, at the full rigid-object lead) while the thumb pushes the
+                                         # near end out to fence_push_max_x_m: the object turns about the fence
+                                         # point, not about its near end (0 = off)
+    fence_push_max_x_m: float = 0.015    # ... world x, as far as the thumb reaches
     fence_pull_m: float = 0.01           # ... the fence finger pulls this far (presses the face)
-    fine_pull_deg: float = 25.0          # after a fence pull, alignment pulls shorten to align_pull_length_m x
-                                         # min(1, |yaw - 90°| / this) (0 = off): the fence turn leaves a small error
-    stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = align pulls along -x, 0 = along -n
-    near_end_stop_first: bool = True     # ... and takes that place before the touch (the touch draws the object in)
-    near_end_stop_deg: float = 20.0      # yaw - 90° at least this: the thumb first waits behind the near end
-    thumb_in_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
-    # --- drag (phase 3)
-    drag_pulls: int = 2
-    drag_skip_m: float = 0.01            # near face this close to the thumb: the next pull is the final (hooking) one
-    settle_max_ticks: int = 20           # soft objects: before each drag-phase step, wait up to this long for the
-                                         # object to come to rest (0 = off)
+    fine_pull_deg: float = 25.0          # after a fence pull, pulls shorten to pull_length_m x
+                                         # min(1, |yaw - 90°| / this) (0 = off)
+    stopped_pull_x: float = 1.0          # with the thumb behind the near end: 1 = pull along -x, 0 = along the
+                                         # far face's inward normal
+
+    def validate(self) -> None:
+        if self.max_pulls < 0:
+            raise ValueError("max_pulls must be >= 0")
+        if not 0 < self.tol_deg < 45:
+            raise ValueError("tol_deg must be in (0, 45)")
+        if self.fence_pulls < 0 or self.fence_pull_m < 0 or self.fine_pull_deg < 0:
+            raise ValueError("fence_pulls, fence_pull_m and fine_pull_deg must be >= 0")
+
+
+@dataclass
+class ThumbConfig:
+    """``[thumb]``: the thumb as the backstop the drag pulls the object against and the pinch's opposing
+    digit. Its tip waits ``gap_m`` behind the near face; it swings in high through ``via_m``, or low along
+    a line behind the near face (it hangs below the palm: swung in high, its distal link passes ~3 cm below
+    its tip). Lengths in m (world frame), times in ticks (20 Hz)."""
+
+    near_end_first: bool = True          # near end on the thumb's side: the thumb takes its place behind it
+                                         # before the touch (the touch draws the object in)
+    near_end_deg: float = 20.0           # yaw - 90° at least this: the near end is on the thumb's side, and the
+                                         # thumb waits behind it while the far-end pulls turn the object
+    backstop_deg: float = 6.0            # the thumb comes in as the drag's backstop once |yaw - 90°| <= this
+    above_ticks: int = 14                # start pose -> above the point behind the near face
+    lower_ticks: int = 10                # -> down behind the near face
+    heights_m: tuple[float, ...] = (0.03, 0.02)  # tip centre above the table top (tried in order; lower
+                                         # reaches nearer the wrist)
+    gap_m: float = 0.015                 # tip centre behind the near face (~ the tip radius + 3 mm)
+    contact_m: float = 0.004             # a drag pull brings the near face this far past the free gap
+    min_x_m: float = -0.015              # the tip reaches the lawn between these (world x)
+    max_x_m: float = 0.015
+    above_m: float = 0.045               # approach height above the waiting point
+    via_m: tuple[float, float, float] = (-0.03, 0.09, 0.085)  # high point it swings in through (world)
+    entry_low: bool = True               # behind the near end (yaw > 90°) or for a tall object it comes in low
+                                         # from behind (else high: its links hang below the tip)
+    low_entry_height_m: float = 0.055    # ... tall: the object's top more than this above the table
+    entry_lift_m: float = 0.015          # ... this far above the waiting point
+    entry_back_m: float = 0.03           # ... this far behind it (-x), where it reaches
+    recentre_m: float = 0.03             # before the drag (until the grasp deadline), a waiting thumb this far off
+                                         # the object's centre line moves to it
+    clear_m: float = 0.03                # the tip passes at least this far above the object's top
+    y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
+
+    def validate(self) -> None:
+        _at_least_one(self, ("above_ticks", "lower_ticks"))
+
+
+@dataclass
+class DragConfig:
+    """Phase 3, ``[drag]``: hooked pulls of index + middle + ring draw the object onto the waiting thumb;
+    a soft object is left to come to rest before each step, and one near the wrist is pushed back out
+    before the final pull. Times in ticks (20 Hz), lengths in m."""
+
+    pulls: int = 2                       # at most (the last one hooks for the pinch)
+    skip_m: float = 0.01                 # near face this close to the thumb: the next pull is the final one
+    settle_max_ticks: int = 20           # soft objects: before each step wait up to this long for the object to
+                                         # come to rest (0 = off)
     settle_wait_ticks: int = 4           # ... in waits of this many ticks
     settle_move_m: float = 0.0015        # ... at rest: moved at most this far over one wait
     settle_lift_m: float = 0.004         # ... and at most this far above its starting height
-    grasp_min_x_m: float | None = 0.05   # before the final pull, the thumb pushes an object whose centre lies nearer
-                                         # the wrist (world x) out to here, where it reaches (a soft bag pinched at
-                                         # x 0.037 m dropped at once, and so did the box at 45° near x 0.02 m on
-                                         # pybullet 3.2.7; None = off)
+    push_out_min_x_m: float | None = 0.05  # before the final pull the thumb pushes an object whose centre lies
+                                         # nearer the wrist (world x) out to here, where it reaches (None = off)
     push_out_ticks: int = 10             # ... over this long
-    # --- grasp (phase 4): a pinch between the hooked fingers (far face) and the thumb (near face)
-    grasp_deadline_tick: int = 470       # the final (hooking) drag pull starts at the latest here
-    thumb_above_ticks: int = 14          # thumb: start pose -> above the point behind the near face
-    thumb_lower_ticks: int = 10          # -> down behind the near face
-    squeeze_ticks: int = 10              # squeeze ramps in over this
-    thumb_heights_m: tuple[float, ...] = (0.03, 0.02)  # thumb tip centre above the table top at the pinch
-                                         # (tried in order; lower reaches nearer the wrist)
-    thumb_gap_m: float = 0.015           # thumb tip centre behind the near face (~ the tip radius + 3 mm)
-    thumb_contact_m: float = 0.004       # a drag pull brings the near face this far past the free gap
-    thumb_min_x_m: float = -0.015        # the thumb tip reaches the lawn between these (world x)
-    thumb_max_x_m: float = 0.015
-    thumb_above_m: float = 0.045         # approach height above the pinch point
-    thumb_via_m: tuple[float, float, float] = (-0.03, 0.09, 0.085)  # high point the thumb swings in through
-    thumb_entry_low: bool = True         # behind the near end (yaw > 90°) or for a tall object the thumb comes in
-                                         # low from behind (else high: its links hang below the tip)
-    thumb_low_entry_height_m: float = 0.055  # ... tall: the object's top above the table more than this
-    thumb_entry_lift_m: float = 0.015    # ... this far above the stop
-    thumb_entry_back_m: float = 0.03     # ... this far behind it (-x), where it reaches
-    thumb_recentre_m: float = 0.03       # before the drag (until the grasp deadline), a waiting thumb this far off the
-                                         # object's centre line moves
-    thumb_clear_m: float = 0.03          # the thumb tip passes at least this far above the object's top
-    thumb_y_range_m: tuple[float, float] = (0.0, 0.09)  # where the thumb can oppose (world y; IK-checked)
-    finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
-    finger_lift_m: float = 0.01          # ... and up (a long object; its overhang would sag)
-    short_finger_lift_m: float = 0.0     # ... a short object: level (lifted tips ride up over a low object's top
-                                         # and tilt it up over the thumb)
-    off_centre_squeeze_m: float = 0.04   # ... for a soft long object pinched off its centre: the thumb's line more than
-    off_centre_m: float = 0.025          # this far (y) from the object's centre; its overhang sags and levers it out
-    squeeze_balance: bool = True         # long objects: scale the finger squeezes so they pull on the thumb's line
-    squeeze_boost_max: float = 1.5       # fingers balancing an off-centre pinch squeeze up to this much more
-    thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
-    # --- force / speed
-    lead_rad: float = 0.35               # max leader-follower lead per joint during pulls (hard)
-    soft_lead_scale: float = 0.45        # soft objects: lead and squeeze scaled by this
-    soft_time_scale: float = 1.4         # soft objects: pull segment durations scaled by this
-    soft_grasp_scale: float = 1.6        # soft objects: grasp squeeze scaled by this. Paper: weak force for the
-                                         # drag, but "firmly grasped by all fingers"; a soft object yields, so it needs
-                                         # a deeper overshoot
-    palm_pose_is_inertial: bool = False  # treat the observed palm pose as the palm's centre-of-mass frame
-    # --- the leader as a person moves it (the paper's leader is a hand in a data glove: it moves smoothly)
-    leader_max_vel_rad_s: float = 4.0           # per joint (0 = unbounded); a human finger joint reaches ~5-10 rad/s at most in a
-                                                # fast grasp, a glove operator dragging an object moves slower
-    leader_max_acc_rad_s2: float = 40.0         # per joint (0 = unbounded); full speed from rest in 0.1 s (2 ticks)
 
     def validate(self) -> None:
-        if self.settle_max_ticks < 0:
-            raise ValueError("settle_max_ticks must be >= 0")
-        for name in ("settle_wait_ticks", "push_out_ticks", "touch_lower_ticks", "touch_hold_ticks",
-                     "touch_lift_ticks", "reach_ticks", "lower_ticks", "drag_ticks", "release_ticks",
-                     "thumb_above_ticks", "thumb_lower_ticks", "squeeze_ticks"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1")
-        if self.max_align_pulls < 0 or self.drag_pulls < 0:
-            raise ValueError("max_align_pulls and drag_pulls must be >= 0")
-        if not 0 < self.align_tol_deg < 45:
-            raise ValueError("align_tol_deg must be in (0, 45)")
-        if not 0 < self.soft_grasp_scale <= 2:
-            raise ValueError("soft_grasp_scale must be in (0, 2]")
-        for name in ("leader_max_vel_rad_s", "leader_max_acc_rad_s2"):
-            v = getattr(self, name)
-            if not v >= 0:  # NaN fails too
-                raise ValueError(f"{name} must be >= 0 (0 = unbounded)")
-        if self.lead_rad <= 0 or not 0 < self.soft_lead_scale <= 1:
-            raise ValueError("lead_rad must be > 0 and soft_lead_scale in (0, 1]")
-        if self.soft_time_scale < 1:
-            raise ValueError("soft_time_scale must be >= 1")
-        if self.fence_pulls < 0 or self.fence_pull_m < 0 or self.fine_pull_deg < 0:
-            raise ValueError("fence_pulls, fence_pull_m and fine_pull_deg must be >= 0")
-        if self.high_hook_m is not None and (self.high_hook_m <= 0 or not 0 < self.high_hook_frac <= 1):
-            raise ValueError("high_hook_m must be > 0 (or None) and high_hook_frac in (0, 1]")
+        if self.pulls < 0 or self.settle_max_ticks < 0:
+            raise ValueError("pulls and settle_max_ticks must be >= 0")
+        _at_least_one(self, ("settle_wait_ticks", "push_out_ticks"))
+
+
+@dataclass
+class GraspConfig:
+    """Phase 4, ``[grasp]``: a pinch between the hooked fingers (far face) and the thumb (near face), each
+    with a leader overshoot past its face that the PD law turns into squeeze force; held to the end of the
+    trial. Times in ticks (20 Hz), lengths in m."""
+
+    deadline_tick: int = 470             # the final (hooking) drag pull starts at the latest here
+    squeeze_ticks: int = 10              # the squeeze ramps in over this
+    finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
+    finger_lift_m: float = 0.01          # ... and up, on a long object (its overhang would sag)
+    short_finger_lift_m: float = 0.0     # ... on a short object (level: lifted tips ride up over a low object's
+                                         # top and tilt it up over the thumb)
+    off_centre_squeeze_m: float = 0.04   # finger overshoot for a soft long object pinched off its centre (its
+    off_centre_m: float = 0.025          # overhang sags and levers it out): the thumb's line this far (y) off it
+    balance: bool = True                 # long objects: scale the finger squeezes so they pull on the thumb's line
+    boost_max: float = 1.5               # ... a balancing finger squeezes up to this much more
+    thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
+
+    def validate(self) -> None:
+        _at_least_one(self, ("squeeze_ticks",))
         if self.off_centre_squeeze_m < 0 or self.off_centre_m < 0:
             raise ValueError("off_centre_squeeze_m and off_centre_m must be >= 0")
         if self.finger_lift_m < 0 or self.short_finger_lift_m < 0:
             raise ValueError("finger_lift_m and short_finger_lift_m must be >= 0")
+
+
+@dataclass
+class SoftConfig:
+    """``[soft]``: soft objects are dragged with weak force and slower, but firmly grasped (the paper: the
+    petbottle bag's data "was collected with weak force", and "in all cases, the object is firmly grasped by
+    all fingers"; a soft object yields, so the squeeze needs a deeper overshoot)."""
+
+    lead_scale: float = 0.45             # every leader lead scaled by this (a fence pull's excepted)
+    time_scale: float = 1.4              # pull, thumb and squeeze durations scaled by this
+    grasp_scale: float = 1.6             # the grasp squeeze scaled by this
+
+    def validate(self) -> None:
+        if not 0 < self.lead_scale <= 1:
+            raise ValueError("lead_scale must be in (0, 1]")
+        if self.time_scale < 1:
+            raise ValueError("time_scale must be >= 1")
+        if not 0 < self.grasp_scale <= 2:
+            raise ValueError("grasp_scale must be in (0, 2]")
+
+
+@dataclass
+class LeaderConfig:
+    """``[leader]``: the leader command as a person's hand in a data glove moves it (the paper's leader):
+    each joint at most this fast and accelerating at most this much, braking to stop on its target."""
+
+    max_vel_rad_s: float = 4.0           # per joint (0 = unbounded); a human finger joint reaches ~5-10 rad/s at
+                                         # most in a fast grasp, a glove operator dragging an object moves slower
+    max_acc_rad_s2: float = 40.0         # per joint (0 = unbounded); full speed from rest in 0.1 s (2 ticks)
+
+    def validate(self) -> None:
+        for name in ("max_vel_rad_s", "max_acc_rad_s2"):
+            if not getattr(self, name) >= 0:  # NaN fails too
+                raise ValueError(f"{name} must be >= 0 (0 = unbounded)")
+
+
+def _at_least_one(cfg: Any, names: tuple[str, ...]) -> None:
+    for name in names:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1")
+
+
+# The flat layout of earlier trial files (``meta.extra["controller_config"]``) and demonstrator files: each
+# old key and where it lives now. DemoConfig reads either layout.
+FLAT_KEYS: dict[str, str] = {
+    "touch_start_tick": "touch.start_tick", "touch_lower_ticks": "touch.lower_ticks",
+    "touch_hold_ticks": "touch.hold_ticks", "touch_lift_ticks": "touch.lift_ticks",
+    "touch_finger_rad": "touch.finger_rad", "touch_lead_rad": "touch.lead_rad",
+    "reach_ticks": "pull.reach_ticks", "lower_ticks": "pull.lower_ticks", "drag_ticks": "pull.pull_ticks",
+    "release_ticks": "pull.release_ticks", "hook_clearance_m": "pull.hook_clearance_m",
+    "hook_height_m": "pull.hook_height_m", "pull_height_frac": "pull.height_frac", "high_hook_m": "pull.high_hook_m",
+    "high_hook_frac": "pull.high_hook_frac", "approach_height_m": "pull.approach_height_m",
+    "drag_end_x_m": "pull.end_x_m", "object_stop_x_m": "pull.object_stop_x_m",
+    "max_reach_error_m": "pull.max_reach_error_m", "lead_rad": "pull.lead_rad",
+    "align_tol_deg": "align.tol_deg", "middle_band_deg": "align.middle_band_deg", "max_align_pulls": "align.max_pulls",
+    "align_pull_length_m": "align.pull_length_m", "thumb_push_m": "align.thumb_push_m",
+    "thumb_push_lever": "align.thumb_push_lever", "thumb_push_lever_thumb_side": "align.thumb_push_lever_thumb_side",
+    "couple_push_m": "align.couple_push_m", "fence_pulls": "align.fence_pulls",
+    "fence_push_max_x_m": "align.fence_push_max_x_m", "fence_pull_m": "align.fence_pull_m",
+    "fine_pull_deg": "align.fine_pull_deg", "stopped_pull_x": "align.stopped_pull_x",
+    "near_end_stop_first": "thumb.near_end_first", "near_end_stop_deg": "thumb.near_end_deg",
+    "thumb_in_deg": "thumb.backstop_deg", "thumb_above_ticks": "thumb.above_ticks",
+    "thumb_lower_ticks": "thumb.lower_ticks", "thumb_heights_m": "thumb.heights_m", "thumb_gap_m": "thumb.gap_m",
+    "thumb_contact_m": "thumb.contact_m", "thumb_min_x_m": "thumb.min_x_m", "thumb_max_x_m": "thumb.max_x_m",
+    "thumb_above_m": "thumb.above_m", "thumb_via_m": "thumb.via_m", "thumb_entry_low": "thumb.entry_low",
+    "thumb_low_entry_height_m": "thumb.low_entry_height_m", "thumb_entry_lift_m": "thumb.entry_lift_m",
+    "thumb_entry_back_m": "thumb.entry_back_m", "thumb_recentre_m": "thumb.recentre_m",
+    "thumb_clear_m": "thumb.clear_m", "thumb_y_range_m": "thumb.y_range_m",
+    "drag_pulls": "drag.pulls", "drag_skip_m": "drag.skip_m", "settle_max_ticks": "drag.settle_max_ticks",
+    "settle_wait_ticks": "drag.settle_wait_ticks", "settle_move_m": "drag.settle_move_m",
+    "settle_lift_m": "drag.settle_lift_m", "grasp_min_x_m": "drag.push_out_min_x_m",
+    "push_out_ticks": "drag.push_out_ticks",
+    "grasp_deadline_tick": "grasp.deadline_tick", "squeeze_ticks": "grasp.squeeze_ticks",
+    "finger_squeeze_m": "grasp.finger_squeeze_m", "finger_lift_m": "grasp.finger_lift_m",
+    "short_finger_lift_m": "grasp.short_finger_lift_m", "off_centre_squeeze_m": "grasp.off_centre_squeeze_m",
+    "off_centre_m": "grasp.off_centre_m", "squeeze_balance": "grasp.balance", "squeeze_boost_max": "grasp.boost_max",
+    "thumb_squeeze_m": "grasp.thumb_squeeze_m",
+    "soft_lead_scale": "soft.lead_scale", "soft_time_scale": "soft.time_scale", "soft_grasp_scale": "soft.grasp_scale",
+    "leader_max_vel_rad_s": "leader.max_vel_rad_s", "leader_max_acc_rad_s2": "leader.max_acc_rad_s2",
+}
+# Flat keys of options since removed, with the only value they ever had (a file may carry it; any other
+# value is an error).
+REMOVED_FLAT_KEYS: dict[str, Any] = {"palm_pose_is_inertial": False}
+
+
+@dataclass
+class DemoConfig:
+    """The scripted demonstrator's settings, one table per phase or part (see the module doc).
+
+    TOML-loadable with ``twin.config.load_config(DemoConfig, path)``: ``[touch]``, ``[pull]``, ``[align]``,
+    ``[thumb]``, ``[drag]``, ``[grasp]``, ``[soft]``, ``[leader]`` tables, each field optional. The flat keys
+    of earlier files (``FLAT_KEYS``, e.g. ``max_align_pulls = 2`` for ``[align] max_pulls = 2``) are read too.
+    """
+
+    touch: TouchConfig = field(default_factory=TouchConfig)
+    pull: PullConfig = field(default_factory=PullConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    thumb: ThumbConfig = field(default_factory=ThumbConfig)
+    drag: DragConfig = field(default_factory=DragConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    soft: SoftConfig = field(default_factory=SoftConfig)
+    leader: LeaderConfig = field(default_factory=LeaderConfig)
+
+    def validate(self) -> None:
+        for f in fields(self):
+            getattr(self, f.name).validate()
+
+    @classmethod
+    def migrate(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """``data`` (a dict of this config's tables) with the flat keys of ``FLAT_KEYS`` moved into their
+        tables. ValueError names an unknown top-level key (with the close names, flat or dotted), a key
+        given both ways, and a removed option set to a value it never had."""
+        tables = {f.name for f in fields(cls)}
+        out = {k: (dict(v) if k in tables and isinstance(v, dict) else v) for k, v in data.items()
+               if k in tables}
+        for key, value in data.items():
+            if key in tables:
+                continue
+            if key in REMOVED_FLAT_KEYS:
+                if value != REMOVED_FLAT_KEYS[key]:
+                    raise ValueError(f"{key} = {value!r}: this option was removed (only "
+                                     f"{REMOVED_FLAT_KEYS[key]!r} is accepted, and ignored)")
+                continue
+            if key not in FLAT_KEYS:
+                close = difflib.get_close_matches(key, list(FLAT_KEYS) + list(FLAT_KEYS.values()), n=2, cutoff=0.7)
+                hint = "; did you mean " + " or ".join(
+                    f"{m!r}" + (f" ({FLAT_KEYS[m]})" if m in FLAT_KEYS else "") for m in close) + "?" if close else ""
+                raise ValueError(f"unknown field {key!r}{hint} (tables: {', '.join(sorted(tables))})")
+            table, name = FLAT_KEYS[key].split(".")
+            sub = out.setdefault(table, {})
+            if not isinstance(sub, dict):
+                continue  # the table itself is malformed: the loader reports it
+            if name in sub:
+                raise ValueError(f"{key} and {FLAT_KEYS[key]} both given")
+            sub[name] = value
+        return out
 
 
 @dataclass
@@ -241,7 +406,7 @@ class _Segment:
     t1: int
     q0: np.ndarray
     q1: np.ndarray
-    lead_rad: float  # max leader-follower lead per joint (soft_lead_scale already applied)
+    lead_rad: float  # max leader-follower lead per joint (soft.lead_scale already applied)
     tag: str
     squeeze: np.ndarray | None = None  # (16,) extra leader offset added on top (grasp)
 
@@ -260,18 +425,6 @@ def _braking_speed(dist: np.ndarray, amax: float) -> np.ndarray:
     return np.maximum(n * amax, np.minimum(dist, amax))
 
 
-@lru_cache(maxsize=4)
-def _palm_inertial_offset(urdf: str) -> np.ndarray:
-    """palm_link's inertial origin (3,) m in the palm frame (from the URDF)."""
-    root = ET.parse(urdf).getroot()
-    for link in root.findall("link"):
-        if link.get("name") == "palm_link":
-            o = link.find("inertial/origin")
-            if o is not None:
-                return np.array([float(v) for v in o.get("xyz", "0 0 0").split()])
-    return np.zeros(3)
-
-
 def object_yaw_deg(object_quat: np.ndarray) -> float:
     """Yaw (deg, [0, 180)) of the object's long axis (object x) about +z from world +x, undirected."""
     a = quat_to_matrix(object_quat)[:, 0]
@@ -288,7 +441,6 @@ class ScriptedDemonstrator:
         self.config = config or DemoConfig()
         self.config.validate()
         self.kin = kinematics(spec)
-        self._com_offset = _palm_inertial_offset(str(spec.urdf_path))
         self.reset()
 
     # ------------------------------------------------------------------ protocol
@@ -311,7 +463,7 @@ class ScriptedDemonstrator:
         self._touch_planned = False
         self._fp: np.ndarray | None = None
         # object position (3,) m at the last settle_wait_ticks + 1 observations
-        self._positions: deque[np.ndarray] = deque(maxlen=self.config.settle_wait_ticks + 1)
+        self._positions: deque[np.ndarray] = deque(maxlen=self.config.drag.settle_wait_ticks + 1)
         self._rest_z: float | None = None  # object height (m) at the first observation, at rest on the table
         self._waited = 0  # ticks waited so far for the object to settle before the next drag-phase step
         self._leader: np.ndarray | None = None  # (16,) rad: the last leader command sent
@@ -332,20 +484,20 @@ class ScriptedDemonstrator:
         cmd = q + np.clip(target - q, -seg.lead_rad, seg.lead_rad)
         if seg.squeeze is not None:
             ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
-            cmd = target + ramp * seg.squeeze * (self.config.soft_grasp_scale if self.soft else 1.0)
+            cmd = target + ramp * seg.squeeze * (self.config.soft.grasp_scale if self.soft else 1.0)
         cmd = self._smooth(self.spec.clip_joints(cmd), q)
         self.tick += 1
         return cmd
 
     def _smooth(self, cmd: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The planned leader ``cmd`` (16,) rad as a person's hand follows it: each joint moves toward it
-        at most ``leader_max_vel_rad_s`` fast and changes its speed by at most ``leader_max_acc_rad_s2``,
+        at most ``leader.max_vel_rad_s`` fast and changes its speed by at most ``leader.max_acc_rad_s2``,
         braking so it can stop on the target (time-optimal within the bounds). Starts at rest at ``q``."""
         c = self.config
         if self._leader is None:
             self._leader = np.asarray(q, dtype=np.float64).copy()
-        vmax = c.leader_max_vel_rad_s * TICK_S if c.leader_max_vel_rad_s > 0 else np.inf
-        amax = c.leader_max_acc_rad_s2 * TICK_S * TICK_S if c.leader_max_acc_rad_s2 > 0 else np.inf
+        vmax = c.leader.max_vel_rad_s * TICK_S if c.leader.max_vel_rad_s > 0 else np.inf
+        amax = c.leader.max_acc_rad_s2 * TICK_S * TICK_S if c.leader.max_acc_rad_s2 > 0 else np.inf
         e = cmd - self._leader
         # the fastest step from which the joint can still brake to rest on the target (per tick)
         v_des = np.sign(e) * np.minimum(np.minimum(np.abs(e), vmax), _braking_speed(np.abs(e), amax))
@@ -364,7 +516,7 @@ class ScriptedDemonstrator:
             raise ValueError("ScriptedDemonstrator needs the palm pose (obs.privileged.palm_pose)")
         pose = np.asarray(pr.palm_pose, dtype=np.float64)
         self.R_palm = quat_to_matrix(pose[3:])
-        self.p_palm = pose[:3] - (self.R_palm @ self._com_offset if self.config.palm_pose_is_inertial else 0.0)
+        self.p_palm = pose[:3].copy()
         self.long = pr.object_long
         self.soft = pr.object_soft
         self.size = np.asarray((0.05, 0.05, 0.05) if pr.object_size_m is None else pr.object_size_m, dtype=np.float64)
@@ -399,11 +551,11 @@ class ScriptedDemonstrator:
 
     def _pull_height(self, h_m: float | None = None, frac: float | None = None) -> float:
         """Height (m above the table) for a tip pulling or pinching the object: ``h_m`` (default
-        ``hook_height_m``), but at most ``frac`` (default ``pull_height_frac``) of the object's height, so
+        ``pull.hook_height_m``), but at most ``frac`` (default ``pull.height_frac``) of the object's height, so
         low objects are held below their top, not over it."""
         c = self.config
-        h = c.hook_height_m if h_m is None else h_m
-        return min(h, (c.pull_height_frac if frac is None else frac) * max(self._top_z() - self.table_z, 1e-3))
+        h = c.pull.hook_height_m if h_m is None else h_m
+        return min(h, (c.pull.height_frac if frac is None else frac) * max(self._top_z() - self.table_z, 1e-3))
 
     def _top_z(self) -> float:
         pts = self._footprint()
@@ -449,7 +601,7 @@ class ScriptedDemonstrator:
             err = float(np.linalg.norm(self.tip_world(qq, finger) - np.asarray(p_world)))
             if best is None or err < best[1] - 1e-4:
                 best = (qq, err)
-            if best[1] <= self.config.max_reach_error_m:
+            if best[1] <= self.config.pull.max_reach_error_m:
                 break
         return best
 
@@ -471,15 +623,15 @@ class ScriptedDemonstrator:
     def _add(self, t0: int, dur: int, q0: np.ndarray, q1: np.ndarray, tag: str, lead: float | None = None,
              squeeze: np.ndarray | None = None, full_lead: bool = False) -> int:
         """Append a segment ``q0 -> q1`` over ``dur`` ticks from ``t0``; returns its end tick. ``lead`` (default
-        ``lead_rad``) is scaled by ``soft_lead_scale`` on a soft object unless ``full_lead`` (a stiff fence)."""
+        ``pull.lead_rad``) is scaled by ``soft.lead_scale`` on a soft object unless ``full_lead`` (a stiff fence)."""
         c = self.config
         dur = max(1, int(dur))
-        lead = (c.lead_rad if lead is None else lead) * (c.soft_lead_scale if self.soft and not full_lead else 1.0)
+        lead = (c.pull.lead_rad if lead is None else lead) * (c.soft.lead_scale if self.soft and not full_lead else 1.0)
         self.segments.append(_Segment(t0, t0 + dur, np.array(q0, float), np.array(q1, float), lead, tag, squeeze))
         return t0 + dur
 
     def _ticks(self, n: int) -> int:
-        return int(round(n * (self.config.soft_time_scale if self.soft else 1.0)))
+        return int(round(n * (self.config.soft.time_scale if self.soft else 1.0)))
 
     def _note(self, t: int, note: str) -> None:
         self.log.append((t, self.phase.value, note))
@@ -493,20 +645,20 @@ class ScriptedDemonstrator:
             pass
 
     def _check_deadline(self, t: int) -> None:
-        """Past ``grasp_deadline_tick`` the next pull is the final one (checked once per planning tick)."""
+        """Past ``grasp.deadline_tick`` the next pull is the final one (checked once per planning tick)."""
         if self._deadline_checked:
             return
         self._deadline_checked = True
         c = self.config
-        if t >= c.grasp_deadline_tick and self.phase in (Phase.ALIGN, Phase.DRAG) and not self._final_pull_planned:
+        if t >= c.grasp.deadline_tick and self.phase in (Phase.ALIGN, Phase.DRAG) and not self._final_pull_planned:
             self._note(t, "grasp deadline: final hooking pull")
-            self.drag_pulls_done = max(self.drag_pulls_done, c.drag_pulls - 1)
+            self.drag_pulls_done = max(self.drag_pulls_done, c.drag.pulls - 1)
             self.phase = Phase.DRAG
 
     def _step_touch(self, t: int, last: np.ndarray) -> bool:
         """Touch: lower the straight fingers onto the object and lift them (the human feels where it is)."""
         c = self.config
-        if not self.segments and c.near_end_stop_first and self.long and self._near_end_on_thumb_side():
+        if not self.segments and c.thumb.near_end_first and self.long and self._near_end_on_thumb_side():
             # the near end lies on the thumb's side: the thumb takes its place behind it before the
             # touch, while the object still lies where it was put (the touch draws it toward the palm)
             self._plan_thumb_stop(t, last, near_end=True)
@@ -514,13 +666,13 @@ class ScriptedDemonstrator:
         if not self._touch_planned:
             self._touch_planned = True
             rest = self._rest_with_thumb(last)
-            t = self._add(t, c.touch_start_tick, last, rest, "settle", lead=1.0)
+            t = self._add(t, c.touch.start_tick, last, rest, "settle", lead=1.0)
             qt = rest.copy()
             for f in HOOK_FINGERS:  # lower the (almost straight) fingers about their base joints
-                qt[list(FINGER_JOINTS[f][1:])] = c.touch_finger_rad
-            t = self._add(t, c.touch_lower_ticks, rest, qt, "touch", lead=c.touch_lead_rad)
-            t = self._add(t, c.touch_hold_ticks, qt, qt, "touch-hold", lead=c.touch_lead_rad)
-            self._add(t, c.touch_lift_ticks, qt, rest, "lift", lead=1.0)
+                qt[list(FINGER_JOINTS[f][1:])] = c.touch.finger_rad
+            t = self._add(t, c.touch.lower_ticks, rest, qt, "touch", lead=c.touch.lead_rad)
+            t = self._add(t, c.touch.hold_ticks, qt, qt, "touch-hold", lead=c.touch.lead_rad)
+            self._add(t, c.touch.lift_ticks, qt, rest, "lift", lead=1.0)
             return True
         self.phase = Phase.ALIGN if self.long else Phase.DRAG
         self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
@@ -531,7 +683,7 @@ class ScriptedDemonstrator:
         c = self.config
         if self._stop is None:
             err = self.yaw - 90.0
-            if abs(err) <= c.thumb_in_deg or self.align_pulls >= c.max_align_pulls:
+            if abs(err) <= c.thumb.backstop_deg or self.align_pulls >= c.align.max_pulls:
                 self._plan_thumb_stop(t, last)
                 return True
             if self.align_pulls == 0 and self._near_end_on_thumb_side():
@@ -542,7 +694,7 @@ class ScriptedDemonstrator:
         self._check_deadline(t)
         if self.phase != Phase.ALIGN:
             return False
-        if abs(self.yaw - 90.0) <= c.align_tol_deg or self.align_pulls >= c.max_align_pulls:
+        if abs(self.yaw - 90.0) <= c.align.tol_deg or self.align_pulls >= c.align.max_pulls:
             self._note(t, f"aligned at yaw {self.yaw:.1f}° after {self.align_pulls} pulls")
             self.phase = Phase.DRAG
             return False
@@ -552,7 +704,7 @@ class ScriptedDemonstrator:
                 return True
         if self._plan_align_pull(t, last):
             self.align_pulls += 1
-            self._push_due = c.thumb_push_m > 0
+            self._push_due = c.align.thumb_push_m > 0
             return True
         self._note(t, "no finger reaches behind the far face; dragging")
         self.phase = Phase.DRAG
@@ -567,24 +719,24 @@ class ScriptedDemonstrator:
         if self._stop is None:  # the thumb comes in as the backstop before the first drag pull
             self._plan_thumb_stop(t, last)
             return True
-        if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb_recentre_m \
-                and t < c.grasp_deadline_tick:
+        if not self._recentred and abs(float(self._stop[1]) - float(self.obj_pose[1])) > c.thumb.recentre_m \
+                and t < c.grasp.deadline_tick:
             # it waited behind the near end while the object turned: move it to the centre line for the
             # pinch, if it reaches behind the near face there (else it would land on the object). Not past
             # the deadline: the move would put off the final pull, and the pinch, to the end of the trial
             self._recentred = True
             spot = self._thumb_spot(last)
             p, near, res = spot
-            if res <= c.max_reach_error_m and p[0] <= near - c.thumb_gap_m + 0.003:
+            if res <= c.pull.max_reach_error_m and p[0] <= near - c.thumb.gap_m + 0.003:
                 self._plan_thumb_stop(t, last, low=True, spot=spot)
                 return True
             self._note(t, "the thumb does not reach behind the near face on the centre line; it stays")
         # the final (hooking) pull starts by the grasp deadline: if the next one could not, this one is final
-        next_start = t + self._ticks(c.reach_ticks + c.lower_ticks + c.drag_ticks + c.release_ticks)
-        final = self.drag_pulls_done >= c.drag_pulls - 1 or self._at_stop() or next_start > c.grasp_deadline_tick
+        next_start = t + self._ticks(c.pull.reach_ticks + c.pull.lower_ticks + c.pull.pull_ticks + c.pull.release_ticks)
+        final = self.drag_pulls_done >= c.drag.pulls - 1 or self._at_stop() or next_start > c.grasp.deadline_tick
         if final and not self._pushed_out and self._plan_push_out(t, last):
             return True
-        if self.drag_pulls_done < c.drag_pulls and self._plan_pull(t, last, HOOK_FINGERS, final=final):
+        if self.drag_pulls_done < c.drag.pulls and self._plan_pull(t, last, HOOK_FINGERS, final=final):
             self.drag_pulls_done += 1
             self._final_pull_planned = final
             if final:
@@ -610,56 +762,56 @@ class ScriptedDemonstrator:
 
     def _plan_push_out(self, t: int, q: np.ndarray) -> bool:
         """Before the final pull: if the object's centre lies nearer the wrist than
-        ``grasp_min_x_m`` (world x), the thumb (the backstop) pushes it out by the difference, as far
+        ``drag.push_out_min_x_m`` (world x), the thumb (the backstop) pushes it out by the difference, as far
         as the thumb reaches, and stays there as the new backstop. True: a push was planned."""
         c = self.config
         self._pushed_out = True
-        if c.grasp_min_x_m is None:  # (the drag phase has placed the backstop: self._stop is set)
+        if c.drag.push_out_min_x_m is None:  # (the drag phase has placed the backstop: self._stop is set)
             return False
-        d = min(c.grasp_min_x_m - float(self.obj_pose[0]), c.thumb_max_x_m - float(self._stop[0]))
+        d = min(c.drag.push_out_min_x_m - float(self.obj_pose[0]), c.thumb.max_x_m - float(self._stop[0]))
         if d < 0.005:
             return False
         stop = self._stop + np.array([d, 0.0, 0.0])
-        if self.ik("thumb", stop, q)[1] > c.max_reach_error_m:
+        if self.ik("thumb", stop, q)[1] > c.pull.max_reach_error_m:
             return False
         self._note(t, f"object near the wrist (x {self.obj_pose[0]:.3f} m): the thumb pushes it {1e3 * d:.0f} mm out")
         self._stop = stop
-        self._tip_path(t, q, "thumb", [stop.copy()], self._ticks(c.push_out_ticks), "thumb-push")
+        self._tip_path(t, q, "thumb", [stop.copy()], self._ticks(c.drag.push_out_ticks), "thumb-push")
         return True
 
     def _wait_to_settle(self, t: int, q: np.ndarray) -> bool:
-        """Hold still for ``settle_wait_ticks`` if the object is still moving or lifted off the table (a
+        """Hold still for ``drag.settle_wait_ticks`` if the object is still moving or lifted off the table (a
         released soft object springs back; a pull planned on where it was lands on it). At most
-        ``settle_max_ticks`` in a row, and never past the grasp deadline. True: a wait was planned."""
+        ``drag.settle_max_ticks`` in a row, and never past the grasp deadline. True: a wait was planned."""
         c = self.config
-        if t < c.grasp_deadline_tick and self._waited < c.settle_max_ticks and not self._settled():
-            self._waited += c.settle_wait_ticks
-            self._add(t, c.settle_wait_ticks, q, q, "wait")
+        if t < c.grasp.deadline_tick and self._waited < c.drag.settle_max_ticks and not self._settled():
+            self._waited += c.drag.settle_wait_ticks
+            self._add(t, c.drag.settle_wait_ticks, q, q, "wait")
             return True
         self._waited = 0
         return False
 
     def _settled(self) -> bool:
-        """The object moved at most ``settle_move_m`` over the last ``settle_wait_ticks`` ticks and lies
-        at most ``settle_lift_m`` above its starting height."""
+        """The object moved at most ``drag.settle_move_m`` over the last ``drag.settle_wait_ticks`` ticks and lies
+        at most ``drag.settle_lift_m`` above its starting height."""
         c = self.config
         if len(self._positions) < self._positions.maxlen:
             return True
         moved = float(np.linalg.norm(self._positions[-1] - self._positions[0]))
-        return moved <= c.settle_move_m and float(self.obj_pose[2]) - self._rest_z <= c.settle_lift_m
+        return moved <= c.drag.settle_move_m and float(self.obj_pose[2]) - self._rest_z <= c.drag.settle_lift_m
 
     def _near_end_on_thumb_side(self) -> bool:
-        """yaw - 90° >= ``near_end_stop_deg`` (> 0): the near end lies on the thumb's (+y) side, where the
+        """yaw - 90° >= ``thumb.near_end_deg`` (> 0): the near end lies on the thumb's (+y) side, where the
         thumb waits behind it while the far-end pulls turn the object."""
         c = self.config
-        return c.near_end_stop_deg > 0 and self.yaw - 90.0 >= c.near_end_stop_deg
+        return c.thumb.near_end_deg > 0 and self.yaw - 90.0 >= c.thumb.near_end_deg
 
     def _hook_heights(self) -> list[float]:
-        """Alignment-pull hook heights (m above the table) to try in order: the normal one, then ``high_hook_m``."""
+        """Alignment-pull hook heights (m above the table) to try in order: the normal one, then ``pull.high_hook_m``."""
         c = self.config
         hs = [self._pull_height()]
-        if c.high_hook_m is not None:
-            h = self._pull_height(c.high_hook_m, c.high_hook_frac)
+        if c.pull.high_hook_m is not None:
+            h = self._pull_height(c.pull.high_hook_m, c.pull.high_hook_frac)
             if h > hs[0] + 1e-3:
                 hs.append(h)
         return hs
@@ -675,11 +827,11 @@ class ScriptedDemonstrator:
             xf = self.far_face_x(y)
             if xf is None:
                 continue
-            hook = np.array([xf + c.hook_clearance_m, y, self.table_z + self._pull_height()])
+            hook = np.array([xf + c.pull.hook_clearance_m, y, self.table_z + self._pull_height()])
             q_hook, err = self.ik(finger, hook, q0)
-            if err > c.max_reach_error_m:
+            if err > c.pull.max_reach_error_m:
                 continue
-            above = hook + np.array([0.0, 0.0, max(c.approach_height_m, self._top_z() - hook[2] + 0.012)])
+            above = hook + np.array([0.0, 0.0, max(c.pull.approach_height_m, self._top_z() - hook[2] + 0.012)])
             q_above, _ = self.ik(finger, above, q0)
             return q_above, q_hook, hook
         return None
@@ -701,7 +853,7 @@ class ScriptedDemonstrator:
             if h is not None:
                 qa, qh, hook = h
                 end = hook.copy()
-                end[0] = max(c.drag_end_x_m, hook[0] - max(0.0, near - self._stop_face_x()))
+                end[0] = max(c.pull.end_x_m, hook[0] - max(0.0, near - self._stop_face_x()))
                 hooks[f] = (qa, qh, hook, end)
         if not hooks:
             return False
@@ -718,34 +870,34 @@ class ScriptedDemonstrator:
         q_rest = self._rest_with_thumb(q_from)
         e, n = self._axes()
         err = self.yaw - 90.0
-        pref = "middle" if abs(err) < c.middle_band_deg else ("index" if err < 0 else "ring")
+        pref = "middle" if abs(err) < c.align.middle_band_deg else ("index" if err < 0 else "ring")
         best = next((b for h in self._hook_heights()
                      if (b := self._align_hook(h, q_rest, pref, e, n)) is not None), None)
         if best is None:
             return False
         frac, f, hook, q_hook = best
-        above = hook + np.array([0.0, 0.0, max(c.approach_height_m, self._top_z() - hook[2] + 0.012)])
+        above = hook + np.array([0.0, 0.0, max(c.pull.approach_height_m, self._top_z() - hook[2] + 0.012)])
         q_above, _ = self.ik(f, above, q_rest)
         d = -n
         if self._stop is not None:  # turning about the near end on the thumb: pull straight in (no lateral drift)
-            d = (1.0 - c.stopped_pull_x) * d + c.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
+            d = (1.0 - c.align.stopped_pull_x) * d + c.align.stopped_pull_x * np.array([-1.0, 0.0, 0.0])
         near_end_side = self._stop is not None and (self._stop[1] - self.obj_pose[1]) * err > 0
-        fence = self.soft and near_end_side and self.align_pulls < c.fence_pulls
-        length = c.align_pull_length_m
-        if self._fenced and c.fine_pull_deg > 0:
-            length *= min(1.0, abs(err) / c.fine_pull_deg)
-        end = hook + d / max(np.linalg.norm(d), 1e-9) * (c.fence_pull_m if fence else length)
+        fence = self.soft and near_end_side and self.align_pulls < c.align.fence_pulls
+        length = c.align.pull_length_m
+        if self._fenced and c.align.fine_pull_deg > 0:
+            length *= min(1.0, abs(err) / c.align.fine_pull_deg)
+        end = hook + d / max(np.linalg.norm(d), 1e-9) * (c.align.fence_pull_m if fence else length)
         hooks = {f: (q_above, q_hook, hook, end)}
         note = ""
-        if fence or self.soft and near_end_side and c.couple_push_m > 0:
+        if fence or self.soft and near_end_side and c.align.couple_push_m > 0:
             # soft: the waiting thumb pushes the near end out while the finger pulls the far end in (a couple that
             # turns the object about its centre; turned about its near end, the soft bag is swept under the palm)
             # or holds it (a fence: the object turns about the fence point); only on the near end's side, where the
             # thumb's +x push turns the object the right way
             push = self._stop.copy()
-            push[0] = max(push[0], c.fence_push_max_x_m) if fence else min(push[0] + c.couple_push_m, c.thumb_max_x_m)
+            push[0] = max(push[0], c.align.fence_push_max_x_m) if fence else min(push[0] + c.align.couple_push_m, c.thumb.max_x_m)
             _, res = self.ik("thumb", push, q_from)
-            if res <= c.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
+            if res <= c.pull.max_reach_error_m and push[0] > self._stop[0] + 1e-3:
                 hooks["thumb"] = (q_from, q_from, self._stop.copy(), push)
                 note = f", {'holds; ' if fence else ''}the thumb pushes the near end " \
                        f"{1e3 * (push[0] - self._stop[0]):.0f} mm out"
@@ -766,10 +918,10 @@ class ScriptedDemonstrator:
         for f in (pref,) + tuple(x for x in HOOK_FINGERS if x != pref):
             for frac in np.linspace(0.95, 0.25, 8):
                 contact = self.obj_pose[:3] + n * self.size[1] / 2 + e * frac * self.size[0] / 2
-                hook = contact + n * c.hook_clearance_m
+                hook = contact + n * c.pull.hook_clearance_m
                 hook[2] = self.table_z + h
                 q_hook, res = self.ik(f, hook, q_rest)
-                if res <= c.max_reach_error_m:
+                if res <= c.pull.max_reach_error_m:
                     if best is None or frac > best[0] + 1e-9:
                         best = (frac, f, hook, q_hook)
                     break
@@ -796,18 +948,18 @@ class ScriptedDemonstrator:
         e, n = self._axes()
         # the right thumb comes in from +y: where the near end lies on that side (yaw > 90°) its links
         # knock the end face, so it pushes at the centre (drift compensation only)
-        lo, hi = c.thumb_push_lever if e[1] > 0 else c.thumb_push_lever_thumb_side
+        lo, hi = c.align.thumb_push_lever if e[1] > 0 else c.align.thumb_push_lever_thumb_side
         for frac in np.linspace(hi, lo, 5):
             contact = self.obj_pose[:3] - n * self.size[1] / 2 - e * frac * self.size[0] / 2
-            hook = contact - n * (c.thumb_gap_m + 0.008)
-            hook[2] = self.table_z + self._pull_height(c.thumb_heights_m[0])
+            hook = contact - n * (c.thumb.gap_m + 0.008)
+            hook[2] = self.table_z + self._pull_height(c.thumb.heights_m[0])
             q_hook, res = self.ik("thumb", hook, q_rest)
-            if res > c.max_reach_error_m:
+            if res > c.pull.max_reach_error_m:
                 continue
-            above = hook + np.array([0.0, 0.0, max(c.thumb_above_m, self._top_z() - hook[2] + 0.015)])
+            above = hook + np.array([0.0, 0.0, max(c.thumb.above_m, self._top_z() - hook[2] + 0.015)])
             q_above, _ = self.ik("thumb", above, q_hook)
             self._note(t, f"thumb pushes the near face out at yaw {self.yaw:.1f}°")
-            self._schedule_pull(t, q_from, q_rest, {"thumb": (q_above, q_hook, hook, hook + n * c.thumb_push_m)}, False)
+            self._schedule_pull(t, q_from, q_rest, {"thumb": (q_above, q_hook, hook, hook + n * c.align.thumb_push_m)}, False)
             return True
         return False
 
@@ -858,61 +1010,61 @@ class ScriptedDemonstrator:
         reach[-1] = q_above
         prev = np.array(q_from, dtype=np.float64)
         for w in reach:
-            t = self._add(t, self._ticks(c.reach_ticks / n_reach), prev, w, "reach", lead=1.0)
+            t = self._add(t, self._ticks(c.pull.reach_ticks / n_reach), prev, w, "reach", lead=1.0)
             prev = w
-        t = self._add(t, self._ticks(c.lower_ticks), q_above, q_hook, "lower", lead=0.2)
+        t = self._add(t, self._ticks(c.pull.lower_ticks), q_above, q_hook, "lower", lead=0.2)
         prev = q_hook
         for w in ways:
-            t = self._add(t, self._ticks(c.drag_ticks / n_way), prev, w, "pull", full_lead=full_lead)
+            t = self._add(t, self._ticks(c.pull.pull_ticks / n_way), prev, w, "pull", full_lead=full_lead)
             prev = w
         if final:
             return
-        t = self._add(t, self._ticks(c.release_ticks // 2), prev, q_up, "release", lead=1.0)
-        self._add(t, self._ticks(c.release_ticks - c.release_ticks // 2), q_up, q_rest, "straighten", lead=1.0)
+        t = self._add(t, self._ticks(c.pull.release_ticks // 2), prev, q_up, "release", lead=1.0)
+        self._add(t, self._ticks(c.pull.release_ticks - c.pull.release_ticks // 2), q_up, q_rest, "straighten", lead=1.0)
 
     def _at_stop(self) -> bool:
-        """The near face is already within ``drag_skip_m`` of where a drag would bring it (the thumb)."""
+        """The near face is already within ``drag.skip_m`` of where a drag would bring it (the thumb)."""
         if self._stop is None:
             return False
         near = self.near_face_x(float(self._stop[1]))
-        return near is not None and near - self._stop_face_x() <= self.config.drag_skip_m
+        return near is not None and near - self._stop_face_x() <= self.config.drag.skip_m
 
     def _stop_face_x(self) -> float:
         """World x where a drag pull should bring the object's near face (against the thumb when it waits)."""
         if self._stop is None:
-            return self.config.object_stop_x_m
-        return float(self._stop[0] + self.config.thumb_gap_m - self.config.thumb_contact_m)
+            return self.config.pull.object_stop_x_m
+        return float(self._stop[0] + self.config.thumb.gap_m - self.config.thumb.contact_m)
 
     def _thumb_spot(self, q: np.ndarray, near_end: bool = False) -> tuple[np.ndarray, float, float]:
         """Where the thumb tip waits behind the near face: (point (3,) world m, near-face x, IK residual m).
 
-        Candidates: lines y near the object's centre (nearest first) inside ``thumb_y_range_m`` and the
-        heights ``thumb_heights_m``; the first the thumb reaches (IK residual <= max_reach_error_m)
-        ``thumb_gap_m`` behind the near face wins. Without one, the reachable point nearest to the
-        centre line is used (clipped to ``thumb_min_x_m`` .. ``thumb_max_x_m``).
+        Candidates: lines y near the object's centre (nearest first) inside ``thumb.y_range_m`` and the
+        heights ``thumb.heights_m``; the first the thumb reaches (IK residual <= ``pull.max_reach_error_m``)
+        ``thumb.gap_m`` behind the near face wins. Without one, the reachable point nearest to the
+        centre line is used (clipped to ``thumb.min_x_m`` .. ``thumb.max_x_m``).
         """
         c = self.config
         y0 = float(self.obj_pose[1])
         if near_end:  # the line through the object's nearest (-x) point
             pts = self._footprint()
             y0 = float(pts[np.argmin(pts[:, 0]), 1])
-        ys = sorted({float(np.clip(y0 + d, *c.thumb_y_range_m)) for d in np.arange(-0.06, 0.061, 0.02)},
+        ys = sorted({float(np.clip(y0 + d, *c.thumb.y_range_m)) for d in np.arange(-0.06, 0.061, 0.02)},
                     key=lambda y: (abs(y - y0), -y))
         for y in ys:
             near = self.near_face_x(y)
             if near is None:
                 continue
-            for h in c.thumb_heights_m:
+            for h in c.thumb.heights_m:
                 h = self._pull_height(h)
-                p = np.array([min(near - c.thumb_gap_m, c.thumb_max_x_m), y, self.table_z + h])
+                p = np.array([min(near - c.thumb.gap_m, c.thumb.max_x_m), y, self.table_z + h])
                 _, res = self.ik("thumb", p, q)
-                if res <= c.max_reach_error_m:
+                if res <= c.pull.max_reach_error_m:
                     return p, near, res
-        y = float(np.clip(y0, *c.thumb_y_range_m))
+        y = float(np.clip(y0, *c.thumb.y_range_m))
         near = self.near_face_x(y)
         near = float(self._footprint()[:, 0].min()) if near is None else near
-        x = float(np.clip(near - c.thumb_gap_m, c.thumb_min_x_m, c.thumb_max_x_m))
-        p = np.array([x, y, self.table_z + self._pull_height(c.thumb_heights_m[0])])
+        x = float(np.clip(near - c.thumb.gap_m, c.thumb.min_x_m, c.thumb.max_x_m))
+        p = np.array([x, y, self.table_z + self._pull_height(c.thumb.heights_m[0])])
         _, res = self.ik("thumb", p, q)
         return p, near, res
 
@@ -920,37 +1072,37 @@ class ScriptedDemonstrator:
                          spot: tuple[np.ndarray, float, float] | None = None) -> None:
         """Bring the thumb tip just behind the near face: a backstop the drag pulls the object against,
         and the pinch's opposing digit. ``low`` (or a tall object, or ``near_end``): in along a line
-        behind the near face; else high through ``thumb_via_m``, then down onto the spot. ``spot``: a
+        behind the near face; else high through ``thumb.via_m``, then down onto the spot. ``spot``: a
         ``_thumb_spot(q_from, near_end)`` result already at hand."""
         c = self.config
         q = np.array(q_from, dtype=np.float64)
         stop, near, _ = spot if spot is not None else self._thumb_spot(q, near_end)
         self._stop = stop
-        n = self._ticks(c.thumb_above_ticks)
+        n = self._ticks(c.thumb.above_ticks)
         where = f"thumb backstop at ({stop[0]:.3f}, {stop[1]:.3f}, {stop[2]:.3f}) m, near face {near:.3f} m"
-        if low or c.thumb_entry_low and (near_end or self._top_z() - self.table_z > c.thumb_low_entry_height_m):
+        if low or c.thumb.entry_low and (near_end or self._top_z() - self.table_z > c.thumb.low_entry_height_m):
             # the thumb hangs below the palm (over a tall object its links touch it): from where it is, along
             # y lines behind the near face, just above the stop's height, then forward onto the stop
             self._note(t, where + " (low entry)")
             p0 = self.tip_world(q, "thumb")
-            z_e = stop[2] + c.thumb_entry_lift_m
+            z_e = stop[2] + c.thumb.entry_lift_m
             pts = []
             for y in np.linspace(p0[1], stop[1], 5):
                 # as far back as the thumb reaches, no further in than the stop's own line; where the line
                 # misses the object, no further in than where the thumb is
                 face = self.near_face_x(float(y), band_m=0.02)
-                x = min(p0[0], stop[0]) if face is None else min(face, stop[0] + c.thumb_entry_back_m) \
-                    - c.thumb_entry_back_m
-                while x < stop[0] - 0.005 and self.ik("thumb", np.array([x, y, z_e]), q)[1] > c.max_reach_error_m:
+                x = min(p0[0], stop[0]) if face is None else min(face, stop[0] + c.thumb.entry_back_m) \
+                    - c.thumb.entry_back_m
+                while x < stop[0] - 0.005 and self.ik("thumb", np.array([x, y, z_e]), q)[1] > c.pull.max_reach_error_m:
                     x += 0.005
                 pts.append(np.array([x, y, z_e]))
             pts.append(stop)
-            self._tip_path(t, q, "thumb", pts, n + self._ticks(c.thumb_lower_ticks), "thumb-in")
+            self._tip_path(t, q, "thumb", pts, n + self._ticks(c.thumb.lower_ticks), "thumb-in")
             return
         # high: clear of the object's top by thumb_clear_m (its links hang lower than the tip)
-        clear_z = self._top_z() + c.thumb_clear_m
-        above = stop + np.array([0.0, 0.0, max(c.thumb_above_m, clear_z - stop[2])])
-        via = np.asarray(c.thumb_via_m, dtype=np.float64).copy()
+        clear_z = self._top_z() + c.thumb.clear_m
+        above = stop + np.array([0.0, 0.0, max(c.thumb.above_m, clear_z - stop[2])])
+        via = np.asarray(c.thumb.via_m, dtype=np.float64).copy()
         via[2] = max(via[2], clear_z + 0.01)
         q_via, _ = self.ik("thumb", via, q)
         q_above, _ = self.ik("thumb", above, q_via)
@@ -964,7 +1116,7 @@ class ScriptedDemonstrator:
             t = self._add(t, (n - n // 2) // n_in if k < n_in else (n - n // 2) - ((n - n // 2) // n_in) * (n_in - 1),
                           prev, qk, "thumb-in", lead=1.0)
             prev = qk
-        self._add(t, self._ticks(c.thumb_lower_ticks), q_above, q_stop, "thumb-down", lead=0.3)
+        self._add(t, self._ticks(c.thumb.lower_ticks), q_above, q_stop, "thumb-down", lead=0.3)
 
     def _tip_path(self, t: int, q_from: np.ndarray, finger: str, points: list[np.ndarray], ticks: int, tag: str,
                   per_leg: int = 3) -> int:
@@ -989,7 +1141,7 @@ class ScriptedDemonstrator:
         the thumb's line y: unbalanced, the pinch is a couple that turns a long object in the hand.
         Fingers whose tips are not down at the object (above its top) get 1 (they touch nothing)."""
         w = {f: 1.0 for f in HOOK_FINGERS}
-        if self._stop is None or not self.long or not self.config.squeeze_balance:
+        if self._stop is None or not self.long or not self.config.grasp.balance:
             return w
         y_t = float(self._stop[1])
         tips = {f: self.tip_world(q, f) for f in HOOK_FINGERS}
@@ -1012,7 +1164,7 @@ class ScriptedDemonstrator:
         # the balanced fingers make up the lost grip force, up to squeeze_boost_max each
         tot = sum(w[f] for f in ys)
         if ys and tot > 0:
-            k = min(len(ys) / tot, self.config.squeeze_boost_max)
+            k = min(len(ys) / tot, self.config.grasp.boost_max)
             for f in ys:
                 w[f] *= k
         return w
@@ -1025,19 +1177,19 @@ class ScriptedDemonstrator:
         sq = np.zeros(16)
         w = self._squeeze_weights(q)
         off = abs(float(self.obj_pose[1]) - float(self._stop[1])) if self._stop is not None else 0.0
-        squeeze_m = c.off_centre_squeeze_m if self.soft and self.long and off > c.off_centre_m else c.finger_squeeze_m
-        lift_m = c.finger_lift_m if self.long else c.short_finger_lift_m
+        squeeze_m = c.grasp.off_centre_squeeze_m if self.soft and self.long and off > c.grasp.off_centre_m else c.grasp.finger_squeeze_m
+        lift_m = c.grasp.finger_lift_m if self.long else c.grasp.short_finger_lift_m
         for f in HOOK_FINGERS:  # overshoot of each hooked tip toward the palm (and up, on a long object)
             tip = self.tip_world(q, f)
             qf, _ = self.ik(f, tip + w[f] * np.array([-squeeze_m, 0.0, lift_m]), q)
             idx = list(FINGER_JOINTS[f])
             sq[idx] = qf[idx] - q[idx]
         if self._stop is not None:
-            q_in, _ = self.ik("thumb", self._stop + np.array([c.thumb_squeeze_m, 0.0, 0.0]), q)
+            q_in, _ = self.ik("thumb", self._stop + np.array([c.grasp.thumb_squeeze_m, 0.0, 0.0]), q)
             sq[12:16] = q_in[12:16] - q[12:16]
         self._note(t, f"pinch at yaw {self.yaw:.1f}°, object ({self.obj_pose[0]:.3f}, {self.obj_pose[1]:.3f}) m, "
                       f"{off:.3f} m off the thumb's line, finger overshoot {1e3 * squeeze_m:.0f} mm, squeeze "
                       + ", ".join(f"{f} {w[f]:.2f}" for f in HOOK_FINGERS) + ", "
                       f"near face {float(self._footprint()[:, 0].min()):.3f} m")
-        t = self._add(t, self._ticks(c.squeeze_ticks), q, q, "squeeze", squeeze=sq)
+        t = self._add(t, self._ticks(c.grasp.squeeze_ticks), q, q, "squeeze", squeeze=sq)
         self._add(t, 10_000, q, q, "hold", squeeze=sq)

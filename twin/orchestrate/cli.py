@@ -45,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-eval", action="store_true", help="skip the success evaluation (sim)")
     p.add_argument("--gui", action="store_true", help="PyBullet GUI (sim)")
     p.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
-                   help="demonstrator settings (DemoConfig fields; the rest keep their defaults)")
+                   help="demonstrator settings (DemoConfig: [touch], [pull], [align], [thumb], [drag], [grasp], "
+                        "[soft], [leader] tables; the rest keep their defaults)")
     p.add_argument("--transducer", type=Path, default=None,
                    help="transducer TOML (sim; default calibration/uskin_default.toml, or one from twin calibrate)")
     p.set_defaults(func=cmd_run)
@@ -97,7 +98,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="runner option (value parsed as JSON if possible), repeatable; part of the file name")
     p.add_argument("--demo-config", type=Path, default=None, metavar="TOML",
-                   help="demonstrator settings (DemoConfig fields) for --controller demo")
+                   help="demonstrator settings (DemoConfig tables, as for run) for --controller demo")
     p.add_argument("--workers", type=number_in(int, 0), default=1,
                    help="local worker processes (default 1; 0 = in-process)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,

@@ -27,7 +27,8 @@ CONTROLLERS = ("demo", "hold", "replay", "policy")
 def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = None,
                     trial: str | os.PathLike | None = None, closed_loop_ratio: float = 0.5,
                     device: str = "cpu", demo: dict[str, Any] | None = None):
-    """A controller by name: ``demo`` (scripted demonstrator; ``demo`` overrides ``DemoConfig`` fields),
+    """A controller by name: ``demo`` (scripted demonstrator; ``demo`` overrides ``DemoConfig`` fields as
+    ``{table: {field: value}}`` or the flat keys of ``twin.control.demo.FLAT_KEYS``),
     ``hold`` (home pose), ``replay`` (open-loop leader joints of ``trial``), ``policy`` (a trained
     ``checkpoint``)."""
     if demo and name != "demo":
@@ -61,23 +62,28 @@ def build_scene(object_name: str, orientation_deg: float | None, seed: int, opti
     return config_from_dict(SceneConfig, base, f"scene of {object_name}")
 
 
-# DemoConfig fields a search attempt varies (geometry, force, tolerances), each by up to +-VARIANT_SPREAD
-VARIANT_FIELDS = ("hook_clearance_m", "hook_height_m", "align_pull_length_m", "thumb_push_m", "drag_end_x_m",
-                  "lead_rad", "finger_squeeze_m", "thumb_squeeze_m", "thumb_gap_m", "align_tol_deg")
+# DemoConfig fields (table.field) a search attempt varies (geometry, force, tolerances), each by up to
+# +-VARIANT_SPREAD, drawn in this order
+VARIANT_FIELDS = ("pull.hook_clearance_m", "pull.hook_height_m", "align.pull_length_m", "align.thumb_push_m",
+                  "pull.end_x_m", "pull.lead_rad", "grasp.finger_squeeze_m", "grasp.thumb_squeeze_m", "thumb.gap_m",
+                  "align.tol_deg")
 VARIANT_SPREAD = 0.2
 
 
 def demo_variant(demo: dict[str, Any] | None, attempt: int, seed: int) -> dict[str, Any]:
-    """The DemoConfig overrides of search attempt ``attempt`` on the scene of ``seed``: attempt 0 is ``demo``
-    unchanged; a later one scales each of ``VARIANT_FIELDS`` by a factor in 1 +- VARIANT_SPREAD drawn from
-    an RNG of (seed, attempt), so a search is reproducible from its seed."""
+    """The DemoConfig overrides (``{table: {field: value}}``) of search attempt ``attempt`` on the scene of
+    ``seed``: attempt 0 is ``demo`` unchanged; a later one is ``demo`` (in the table layout) with each of
+    ``VARIANT_FIELDS`` scaled by a factor in 1 +- VARIANT_SPREAD drawn from an RNG of (seed, attempt), so a
+    search is reproducible from its seed."""
     if attempt == 0:
         return dict(demo or {})
     base = config_to_dict(config_from_dict(DemoConfig, dict(demo or {}), "demo options"))
     rng = np.random.default_rng([int(seed), int(attempt), 0x5EA4C])
-    out = dict(demo or {})
-    for name in VARIANT_FIELDS:
-        out[name] = float(base[name]) * float(rng.uniform(1 - VARIANT_SPREAD, 1 + VARIANT_SPREAD))
+    out = {table: dict(v) if isinstance(v, dict) else v for table, v in DemoConfig.migrate(dict(demo or {})).items()}
+    for path in VARIANT_FIELDS:
+        table, name = path.split(".")
+        scale = float(rng.uniform(1 - VARIANT_SPREAD, 1 + VARIANT_SPREAD))
+        out.setdefault(table, {})[name] = float(base[table][name]) * scale
     return out
 
 
