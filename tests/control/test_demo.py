@@ -1,7 +1,6 @@
 """Scripted demonstrator (twin.control.demo) and the sim success evaluator, end to end in the sim."""
 from __future__ import annotations
 
-import re
 from contextlib import contextmanager
 
 import numpy as np
@@ -9,7 +8,8 @@ import pytest
 
 from twin.config import ConfigError, config_from_dict, config_to_dict, load_config, save_config
 from twin.control.demo import (FLAT_KEYS, HOOK_FINGERS, TICK_S, DemoConfig, DragConfig, GraspConfig, LeaderConfig,
-                               PullConfig, ScriptedDemonstrator, SoftConfig, object_yaw_deg)
+                               LeaderMotion, Phase, PullConfig, ScriptedDemonstrator, SoftConfig, object_yaw_deg)
+from twin.hand.spec import FINGER_JOINTS
 from twin.control.evaluate import axis_error_deg, object_palm_distance_m
 from twin.orchestrate.tasks import evaluate_sim_trial, run_sim_trial
 
@@ -99,6 +99,7 @@ def test_demonstrator_is_deterministic_for_the_same_observations(hand):
     again.reset({})
     cmds2 = [again.act(o) for o in seen]
     np.testing.assert_array_equal(np.stack(cmds), np.stack(cmds2))
+    assert again.phase_ticks == ctrl.phase_ticks and list(ctrl.phase_ticks) == [Phase.TOUCH, Phase.ALIGN]
     assert np.isfinite(np.stack(cmds)).all()
     assert_leader_bounded(np.stack(cmds), DemoConfig())
 
@@ -117,17 +118,19 @@ def assert_leader_bounded(leader_rad: np.ndarray, cfg: DemoConfig) -> None:
 def test_the_leader_moves_like_a_hand_toward_a_far_target(hand):
     # a target 1.2 rad away on every joint, reached at the speed bound without overshoot, then held still
     cfg = DemoConfig()
-    ctrl = ScriptedDemonstrator(hand, cfg)
+    leader = LeaderMotion(cfg.leader, hand)
     q0 = hand.clip_joints(np.zeros(16))
     target = hand.clip_joints(q0 + 1.2)
-    out = np.stack([ctrl._smooth(target, q0) for _ in range(40)])
+    out = np.stack([leader.step(target, q0) for _ in range(40)])
     assert_leader_bounded(np.vstack([q0, q0, out]), cfg)  # from rest at q0
     np.testing.assert_allclose(out[-1], target, atol=1e-12)
     assert (np.abs(out - q0) <= np.abs(target - q0) + 1e-12).all()  # never past the target
     v = np.abs(np.diff(out, axis=0)).max(axis=1) / TICK_S
     assert v.max() == pytest.approx(cfg.leader.max_vel_rad_s)  # full speed on the way
-    unbounded = ScriptedDemonstrator(hand, DemoConfig(leader=LeaderConfig(0.0, 0.0)))
-    np.testing.assert_array_equal(unbounded._smooth(target, q0), target)  # 0 = unbounded: the plan as it is
+    leader.reset()  # at rest again, where the hand is
+    np.testing.assert_array_equal(leader.step(target, q0), out[0])
+    unbounded = LeaderMotion(LeaderConfig(0.0, 0.0), hand)
+    np.testing.assert_array_equal(unbounded.step(target, q0), target)  # 0 = unbounded: the plan as it is
 
 
 @pytest.mark.slow
@@ -171,13 +174,20 @@ def _demo_episode(obj: str, yaw_deg: float | None, seed: int, ticks: int, **conf
 
 @pytest.mark.slow
 def test_box_at_45_is_turned_toward_the_palm_axis():
-    # closed loop on yaw: the log shows the alignment pulls and the yaw error shrinking
-    with _demo_episode("corrugated_box", 45.0, 2, 330) as (b, ctrl, _):
+    # closed loop on yaw: far-end pulls by the fingers on the index side (the paper's index finger for 45°,
+    # or the middle one where it has the longer lever; never the ring finger), the thumb pushing the near
+    # face back out between them, and the yaw error shrinks
+    with _demo_episode("corrugated_box", 45.0, 2, 330) as (b, ctrl, ep):
         yaw_end = object_yaw_deg(b.observe().privileged.object_pose[3:])
-    notes = [note for _, _, note in ctrl.log]
-    assert any(n.startswith("align pull with index") for n in notes), notes  # the paper's finger for 45°
-    assert any(n.startswith("thumb pushes the near face out") for n in notes), notes
-    assert abs(yaw_end - 90.0) < 25.0, (yaw_end, notes)  # from 45° ± 3° at the start
+    assert ctrl.phase == Phase.ALIGN
+    travel = _joint_travel_rad(ep.trial.leader_rad[ctrl.phase_ticks[Phase.ALIGN]:])
+    assert travel["index"] > 0.5 and travel["thumb"] > 0.5 and travel["ring"] < 0.05, travel
+    assert abs(yaw_end - 90.0) < 25.0, yaw_end  # from 45° ± 3° at the start
+
+
+def _joint_travel_rad(leader_rad: np.ndarray) -> dict[str, float]:
+    """The largest range (rad) one joint of each finger swept in these (T, 16) leader commands."""
+    return {f: float(np.ptp(leader_rad[:, list(FINGER_JOINTS[f])], axis=0).max()) for f in FINGER_JOINTS}
 
 
 
@@ -187,10 +197,8 @@ def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
     # the far end in; a still thumb (align.couple_push_m = 0) lets the pulls turn the bag about its near end, slower
     err = {}
     for push in (0.015, 0.0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, align={"couple_push_m": push, "fence_pulls": 0}) as (b, ctrl, _):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, align={"couple_push_m": push, "fence_pulls": 0}) as (b, _, _):
             err[push] = abs(object_yaw_deg(b.observe().privileged.object_pose[3:]) - 90.0)
-        notes = [note for _, _, note in ctrl.log]
-        assert any("the thumb pushes the near end" in n for n in notes) == (push > 0), notes
     assert err[0.015] <= 8.0 < 10.0 <= err[0.0], err
 
 
@@ -202,8 +210,7 @@ def test_soft_bag_at_135_is_turned_about_a_finger_fence():
     for fence in (1, 0):
         with _demo_episode("pet_bottle_bag", 135.0, 0, 150, align={"fence_pulls": fence}) as (_, ctrl, ep):
             yaw = [object_yaw_deg(p[3:]) for p in ep.trial.sim.object_pose]
-        t0, first = next((t, n) for t, _, n in ctrl.log if n.startswith("align pull"))
-        assert ("holds; the thumb pushes the near end" in first) == bool(fence), ctrl.log
+        t0 = ctrl.phase_ticks[Phase.ALIGN]  # the thumb waits behind the near end from the start: the first pull
         turn[fence] = yaw[t0] - yaw[-1]
     assert turn[1] >= 20.0 and turn[1] >= turn[0] + 10.0, turn  # measured 28° against 8°
 
@@ -213,13 +220,14 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
     # seed 3: the first drag pull lifts the sponge on the tips; released, it springs back out. Planned at once,
     # the final pull lowers onto it and pushes it further out, and the pinch starts with the near face far from
     # the thumb; after the wait the pull brings the near face onto the thumb.
-    gap = {}
+    gap, final_pull = {}, {}
     for wait in (20, 0):
-        with _demo_episode("sponge", None, 3, 240, drag={"settle_max_ticks": wait}) as (_, ctrl, _):
-            pinch = [n for _, _, n in ctrl.log if n.startswith("pinch")]
-            assert pinch, ctrl.log
-            gap[wait] = float(re.search(r"near face (-?[0-9.]+) m", pinch[0]).group(1)) - float(ctrl._stop[0])
-            assert any(s.tag == "wait" for s in ctrl.segments) == (wait > 0)
+        with _demo_episode("sponge", None, 3, 240, drag={"settle_max_ticks": wait}) as (_, ctrl, ep):
+            t = ctrl.phase_ticks[Phase.HOLD]  # the pinch
+            near = float(ep.trial.sim.object_nodes_m[t][:, 0].min())
+            gap[wait] = near - float(ctrl.tip_world(ep.trial.joint_pos_rad[t].astype(np.float64), "thumb")[0])
+            final_pull[wait] = ctrl.phase_ticks[Phase.GRASP]
+    assert final_pull[20] > final_pull[0], final_pull  # it waited
     free = DemoConfig().thumb.gap_m  # thumb tip centre behind a near face it just touches
     assert gap[20] <= free + 0.006 < free + 0.01 <= gap[0], gap
 
@@ -245,13 +253,16 @@ def test_a_short_object_is_squeezed_level():
 def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
     # bag at 45°, seed 3: aligned only at the deadline, with the thumb 3+ cm off the bag's centre line. Moving it
     # to the centre line then put the pinch off to tick 605, its squeeze still ramping in when the trial ended
-    with _demo_episode("pet_bottle_bag", 45.0, 3, 630) as (_, ctrl, _):
+    with _demo_episode("pet_bottle_bag", 45.0, 3, 630) as (_, ctrl, ep):
         c = ctrl.config
-    late = [(t, n) for t, _, n in ctrl.log if t >= c.grasp.deadline_tick]
-    assert any(n.startswith("pinch") for _, n in late), ctrl.log
-    assert not any(n.startswith("thumb backstop") for _, n in late), late
-    pinch_tick = next(t for t, n in late if n.startswith("pinch"))
-    assert pinch_tick + round(c.grasp.squeeze_ticks * c.soft.time_scale) <= 600, late
+    deadline, pinch = c.grasp.deadline_tick, ctrl.phase_ticks[Phase.HOLD]
+    # aligned only at the deadline: the next pull is the final one (drag and its final pull begin together)
+    assert deadline <= ctrl.phase_ticks[Phase.DRAG] == ctrl.phase_ticks[Phase.GRASP] < pinch, ctrl.phase_ticks
+    # the thumb stays: its tip moves less than a move to the centre line would take it (thumb.recentre_m, 3 cm)
+    q = ep.trial.joint_pos_rad[deadline:pinch + 1].astype(np.float64)
+    tip = np.array([ctrl.tip_world(qk, "thumb") for qk in q])
+    assert np.ptp(tip, axis=0).max() < 0.02, np.ptp(tip, axis=0)
+    assert pinch + round(c.grasp.squeeze_ticks * c.soft.time_scale) <= 600, pinch
 
 
 @pytest.mark.slow
@@ -263,12 +274,9 @@ def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
     # (x 0.042 against 0.037 m for the bag, 0.038 against 0.020 m for the box) and held
     ok, x_pinch = {}, {}
     for x_min in (0.05, None):
-        trial = run_sim_trial(obj, 45.0, seed, "demo", options={"demo": {"drag": {"push_out_min_x_m": x_min}, **UNBOUNDED}})
-        ok[x_min] = trial.meta.success["success"]
-        log = trial.meta.extra["controller_log"]
-        assert any("the thumb pushes it" in n for _, _, n in log) == (x_min is not None), log
-        t_pinch = next(t for t, _, n in log if n.startswith("pinch"))
-        x_pinch[x_min] = float(trial.sim.object_pose[t_pinch][0])
+        with _demo_episode(obj, 45.0, seed, 630, drag={"push_out_min_x_m": x_min}) as (b, ctrl, ep):
+            ok[x_min] = evaluate_sim_trial(b, ep.trial, obj)["success"]
+            x_pinch[x_min] = float(ep.trial.sim.object_pose[ctrl.phase_ticks[Phase.HOLD]][0])
     assert ok[0.05], ok
     assert x_pinch[0.05] >= x_pinch[None] + 0.004, x_pinch
 
@@ -299,7 +307,7 @@ def test_fem_bag_turns_under_a_far_end_pull_like_a_rigid_body(tmp_path):
 
             scene = build_scene(name, 45.0, 0, {"scene": {"offset_m": [-0.03, 0.0]}})
             run_episode(b, ctrl, 113, seed=0, scene=scene, on_tick=on_tick)
-        assert any(n.startswith("align pull") for _, _, n in ctrl.log), ctrl.log
+        assert ctrl.align_pulls == 1
         turn[name] = yaws[112] - yaws[40]
     assert turn[str(rigid)] > 8.0, turn
     assert turn["pet_bottle_bag"] > 0.6 * turn[str(rigid)], turn

@@ -2,13 +2,17 @@
 eval folder; a bad file is one clear error naming the file and the field."""
 from __future__ import annotations
 
+import numpy as np
+
 from twin.config import load_config
 from twin.control.demo import DemoConfig
 from twin.core.trial import read_trial
 
 
-def _touched_tick(trial) -> int:
-    return next(t for t, _, note in trial.meta.extra["controller_log"] if note.startswith("touched"))
+def _touch_tick(trial) -> int:
+    """The first tick at which the index finger's base flexion (joint 1) is commanded past 0.2 rad: the
+    straight finger (-0.15 rad) lowering onto the object's top (touch.finger_rad[0] = 0.95 rad)."""
+    return int(np.argmax(trial.leader_rad[:, 1] > 0.2))
 
 
 def test_run_uses_the_demo_config_and_records_it(tmp_path, twin_cli):
@@ -22,8 +26,8 @@ def test_run_uses_the_demo_config_and_records_it(tmp_path, twin_cli):
     assert ca["touch"]["start_tick"] == DemoConfig().touch.start_tick == 4
     assert cb["touch"]["start_tick"] == 2 and cb["align"]["max_pulls"] == 1
     assert cb["drag"]["pulls"] == DemoConfig().drag.pulls  # the rest: defaults
-    # the touch starts 2 ticks earlier, so the demonstrator's log says it touched 2 ticks earlier
-    assert _touched_tick(a) - _touched_tick(b) == 2
+    # the touch starts 2 ticks earlier: the fingers are lowered 2 ticks earlier
+    assert _touch_tick(a) - _touch_tick(b) == 2 and _touch_tick(b) > 0
 
 
 def test_eval_saves_the_demo_config_next_to_its_tables(tmp_path, twin_cli):

@@ -425,6 +425,41 @@ def _braking_speed(dist: np.ndarray, amax: float) -> np.ndarray:
     return np.maximum(n * amax, np.minimum(dist, amax))
 
 
+class LeaderMotion:
+    """The leader command as a person's hand follows a plan (``LeaderConfig``): each joint moves toward the
+    planned command at most ``max_vel_rad_s`` fast and changes its speed by at most ``max_acc_rad_s2``,
+    braking so it can stop on the target (time-optimal within the bounds), and stops hard at a joint
+    limit. Starts at rest where the hand is; one call per 20 Hz tick (``TICK_S``)."""
+
+    def __init__(self, config: LeaderConfig, spec: HandSpec) -> None:
+        self.config = config
+        self.spec = spec
+        self.reset()
+
+    def reset(self) -> None:
+        self._leader: np.ndarray | None = None  # (16,) rad: the last command sent
+        self._vel = np.zeros(16)  # (16,) rad per tick: its last step
+
+    def step(self, plan_rad: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
+        """The (16,) rad command of this tick toward ``plan_rad`` (16,) rad; ``q_rad`` (16,) rad, the hand's
+        joints, is where the first command starts from rest. A 0 bound is no bound: the plan as it is."""
+        c = self.config
+        if self._leader is None:
+            self._leader = np.asarray(q_rad, dtype=np.float64).copy()
+        vmax = c.max_vel_rad_s * TICK_S if c.max_vel_rad_s > 0 else np.inf
+        amax = c.max_acc_rad_s2 * TICK_S * TICK_S if c.max_acc_rad_s2 > 0 else np.inf
+        e = plan_rad - self._leader
+        # the fastest step from which the joint can still brake to rest on the target (per tick)
+        v_des = np.sign(e) * np.minimum(np.minimum(np.abs(e), vmax), _braking_speed(np.abs(e), amax))
+        v_prev = self._vel
+        v = np.clip(np.clip(v_des, v_prev - amax, v_prev + amax), -vmax, vmax)
+        lo, hi = self.spec.lower_rad - self._leader, self.spec.upper_rad - self._leader
+        v = np.clip(v, np.maximum(lo, v_prev - amax), np.minimum(hi, v_prev + amax))  # a limit stops it hard
+        self._vel = v
+        self._leader = np.where(v == e, plan_rad, self._leader + v)  # within the bounds: the plan exactly
+        return self._leader.copy()
+
+
 def object_yaw_deg(object_quat: np.ndarray) -> float:
     """Yaw (deg, [0, 180)) of the object's long axis (object x) about +z from world +x, undirected."""
     a = quat_to_matrix(object_quat)[:, 0]
@@ -432,7 +467,14 @@ def object_yaw_deg(object_quat: np.ndarray) -> float:
 
 
 class ScriptedDemonstrator:
-    """The scripted human (see module doc). ``act(obs)`` needs ``obs.privileged`` (sim)."""
+    """The scripted human (see module doc). ``act(obs)`` needs ``obs.privileged`` (sim).
+
+    What it shows of itself: ``config``; ``phase`` (the current ``Phase``) and ``phase_ticks`` (the tick
+    each phase began: the planning tick of its first step); ``align_pulls`` and ``drag_pulls_done`` (the
+    pulls so far); ``log`` (its decisions as ``(tick, phase, note)`` text, kept in the trial file);
+    ``leader`` (the ``LeaderMotion`` its commands pass through); the scene of the last observation
+    (``table_z``, ``near_face_x``, ``far_face_x``) and the fingertips' forward kinematics (``tip_world``).
+    """
 
     name = "demo"
 
@@ -441,6 +483,7 @@ class ScriptedDemonstrator:
         self.config = config or DemoConfig()
         self.config.validate()
         self.kin = kinematics(spec)
+        self.leader = LeaderMotion(self.config.leader, spec)  # the plan as a person's hand follows it
         self.reset()
 
     # ------------------------------------------------------------------ protocol
@@ -448,6 +491,7 @@ class ScriptedDemonstrator:
         self.info = dict(info or {})
         self.tick = 0
         self.phase = Phase.TOUCH
+        self.phase_ticks: dict[Phase, int] = {Phase.TOUCH: 0}  # the tick each phase began (planning tick)
         self._deadline_checked = False
         self.segments: list[_Segment] = []
         self.align_pulls = 0
@@ -466,8 +510,7 @@ class ScriptedDemonstrator:
         self._positions: deque[np.ndarray] = deque(maxlen=self.config.drag.settle_wait_ticks + 1)
         self._rest_z: float | None = None  # object height (m) at the first observation, at rest on the table
         self._waited = 0  # ticks waited so far for the object to settle before the next drag-phase step
-        self._leader: np.ndarray | None = None  # (16,) rad: the last leader command sent
-        self._leader_vel = np.zeros(16)  # (16,) rad per tick: its last step
+        self.leader.reset()
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -485,29 +528,9 @@ class ScriptedDemonstrator:
         if seg.squeeze is not None:
             ramp = 1.0 if seg.t1 - seg.t0 > 1000 else min(1.0, (t - seg.t0 + 1) / max(1, seg.t1 - seg.t0))
             cmd = target + ramp * seg.squeeze * (self.config.soft.grasp_scale if self.soft else 1.0)
-        cmd = self._smooth(self.spec.clip_joints(cmd), q)
+        cmd = self.leader.step(self.spec.clip_joints(cmd), q)
         self.tick += 1
         return cmd
-
-    def _smooth(self, cmd: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """The planned leader ``cmd`` (16,) rad as a person's hand follows it: each joint moves toward it
-        at most ``leader.max_vel_rad_s`` fast and changes its speed by at most ``leader.max_acc_rad_s2``,
-        braking so it can stop on the target (time-optimal within the bounds). Starts at rest at ``q``."""
-        c = self.config
-        if self._leader is None:
-            self._leader = np.asarray(q, dtype=np.float64).copy()
-        vmax = c.leader.max_vel_rad_s * TICK_S if c.leader.max_vel_rad_s > 0 else np.inf
-        amax = c.leader.max_acc_rad_s2 * TICK_S * TICK_S if c.leader.max_acc_rad_s2 > 0 else np.inf
-        e = cmd - self._leader
-        # the fastest step from which the joint can still brake to rest on the target (per tick)
-        v_des = np.sign(e) * np.minimum(np.minimum(np.abs(e), vmax), _braking_speed(np.abs(e), amax))
-        v_prev = self._leader_vel
-        v = np.clip(np.clip(v_des, v_prev - amax, v_prev + amax), -vmax, vmax)
-        lo, hi = self.spec.lower_rad - self._leader, self.spec.upper_rad - self._leader
-        v = np.clip(v, np.maximum(lo, v_prev - amax), np.minimum(hi, v_prev + amax))  # a limit stops it hard
-        self._leader_vel = v
-        self._leader = np.where(v == e, cmd, self._leader + v)  # within the bounds: the plan exactly
-        return self._leader.copy()
 
     # ------------------------------------------------------------------ scene
     def _read_scene(self, obs: Observation) -> None:
@@ -633,6 +656,11 @@ class ScriptedDemonstrator:
     def _ticks(self, n: int) -> int:
         return int(round(n * (self.config.soft.time_scale if self.soft else 1.0)))
 
+    def _enter(self, phase: Phase, t: int) -> None:
+        """Go over to ``phase`` at tick ``t`` (``phase_ticks`` keeps the tick each phase began)."""
+        self.phase_ticks.setdefault(phase, t)
+        self.phase = phase
+
     def _note(self, t: int, note: str) -> None:
         self.log.append((t, self.phase.value, note))
 
@@ -653,7 +681,7 @@ class ScriptedDemonstrator:
         if t >= c.grasp.deadline_tick and self.phase in (Phase.ALIGN, Phase.DRAG) and not self._final_pull_planned:
             self._note(t, "grasp deadline: final hooking pull")
             self.drag_pulls_done = max(self.drag_pulls_done, c.drag.pulls - 1)
-            self.phase = Phase.DRAG
+            self._enter(Phase.DRAG, t)
 
     def _step_touch(self, t: int, last: np.ndarray) -> bool:
         """Touch: lower the straight fingers onto the object and lift them (the human feels where it is)."""
@@ -674,7 +702,7 @@ class ScriptedDemonstrator:
             t = self._add(t, c.touch.hold_ticks, qt, qt, "touch-hold", lead=c.touch.lead_rad)
             self._add(t, c.touch.lift_ticks, qt, rest, "lift", lead=1.0)
             return True
-        self.phase = Phase.ALIGN if self.long else Phase.DRAG
+        self._enter(Phase.ALIGN if self.long else Phase.DRAG, t)
         self._note(t, f"touched; yaw {self.yaw:.1f}°, long={self.long}, soft={self.soft}")
         return False
 
@@ -696,7 +724,7 @@ class ScriptedDemonstrator:
             return False
         if abs(self.yaw - 90.0) <= c.align.tol_deg or self.align_pulls >= c.align.max_pulls:
             self._note(t, f"aligned at yaw {self.yaw:.1f}° after {self.align_pulls} pulls")
-            self.phase = Phase.DRAG
+            self._enter(Phase.DRAG, t)
             return False
         if self._push_due:
             self._push_due = False
@@ -707,7 +735,7 @@ class ScriptedDemonstrator:
             self._push_due = c.align.thumb_push_m > 0
             return True
         self._note(t, "no finger reaches behind the far face; dragging")
-        self.phase = Phase.DRAG
+        self._enter(Phase.DRAG, t)
         return False
 
     def _step_drag(self, t: int, last: np.ndarray) -> bool:
@@ -740,15 +768,15 @@ class ScriptedDemonstrator:
             self.drag_pulls_done += 1
             self._final_pull_planned = final
             if final:
-                self.phase = Phase.GRASP
+                self._enter(Phase.GRASP, t)
             return True
-        self.phase = Phase.GRASP
+        self._enter(Phase.GRASP, t)
         return False
 
     def _step_grasp(self, t: int, last: np.ndarray) -> bool:
         """Grasp: pinch the object between the hooked fingers (far face) and the thumb (near face)."""
         self._plan_grasp(t, last)
-        self.phase = Phase.HOLD
+        self._enter(Phase.HOLD, t)
         return True
 
     def _step_hold(self, t: int, last: np.ndarray) -> bool:
