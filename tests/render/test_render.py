@@ -216,14 +216,32 @@ def test_in_memory_trial_and_rate(hand, tmp_path):
 def test_scene_placement_from_params_and_defaults():
     from twin.render.scene import DEFAULT_HAND_POS_M, DEFAULT_TABLE_SIZE_M, scene_placement
 
-    pl = scene_placement({"scene": {"world": {"hand_base_pose": [0.1, 0.2, 0.3, 0, 0, 0, 1], "table_size_m": [1, 1, 0.1]}}})
+    pl = scene_placement({"hand_base_pos_m": [0.1, 0.2, 0.3], "hand_base_quat_xyzw": [0, 0, 0, 1],
+                          "table_size_m": [1, 1, 0.1]})
     assert pl.hand_source == "params" and pl.hand_pos_m == (0.1, 0.2, 0.3) and pl.table_size_m == (1.0, 1.0, 0.1)
+    assert pl.hand_quat_xyzw == (0.0, 0.0, 0.0, 1.0) and pl.table_source == "params"
     d = scene_placement({})
     assert d.hand_source == "default" and d.table_size_m == DEFAULT_TABLE_SIZE_M
     assert np.allclose(d.hand_pos_m, DEFAULT_HAND_POS_M, atol=1e-9)  # = WorldConfig defaults
-    higher = scene_placement({"backend": {"palm_height_m": 0.2}})
-    if higher.hand_source == "default" and higher.hand_pos_m != d.hand_pos_m:  # twin.sim present
-        assert higher.hand_pos_m[2] > d.hand_pos_m[2] + 0.09
+    # only the recorded keys count: the same names elsewhere in params are other things' settings
+    assert scene_placement({"scene": {"hand_base_pos_m": [0.1, 0.2, 0.3], "table_size_m": [1, 1, 0.1]}}) == d
+    assert scene_placement({"hand_base_pos_m": [0.1, 0.2], "table_size_m": [1, 1, float("nan")]}) == d
+    higher = scene_placement({"world": {"palm_height_m": 0.2}})
+    assert higher.hand_source == "default" and higher.hand_pos_m[2] > d.hand_pos_m[2] + 0.09
+
+
+def test_scene_placement_reads_what_the_sim_backend_records():
+    from twin.backends.sim import SimBackend
+    from twin.render.scene import scene_placement
+
+    with SimBackend() as b:
+        b.reset(seed=0)
+        params = b.metadata()["params"]
+        pos, quat = b.palm_pose()
+    pl = scene_placement(params)
+    assert pl.hand_source == "params" and pl.table_source == "params"
+    np.testing.assert_allclose(pl.hand_pos_m, pos)
+    np.testing.assert_allclose(pl.hand_quat_xyzw, quat)
 
 
 def test_force_conversion_documented_constants():

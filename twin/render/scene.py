@@ -1,21 +1,24 @@
 """Replay one trial tick in a PyBullet DIRECT client (no stepping) and take camera images.
 
-Placement (what the trial's ``meta.params`` says, else documented defaults):
+Placement (what the trial's ``meta.params`` records, in the layout of ``SimBackend.metadata()``, else
+documented defaults):
 
-* hand base pose (world): ``params[...]["hand_base_pos_m"]`` (3,) + ``["hand_base_quat_xyzw"]`` (4,), or
-  ``["hand_base_pose"]`` (7,) xyz + quat xyzw, found at any depth of ``params``. Otherwise the
-  ``twin.sim.world.hand_mount`` convention of ``WorldConfig`` (palm down, palm pad centre at
-  (0, 0, ``palm_height_m``) above the rest table top at z = 0, pitched by ``hand_pitch_deg``), with
-  those two values taken from ``params`` when present (any depth) and the WorldConfig defaults
-  otherwise (if those values are rejected, ``DEFAULT_HAND_POS_M`` / ``DEFAULT_HAND_QUAT_XYZW``, the
-  WorldConfig defaults: 0.105 m, 5 deg). Real trials use the same default pose.
-* table: top centre ``sim.table_pos_m[t]`` (so a retracting table moves); size ``table_size_m``
-  (3,) full extents from ``params`` (any depth), else ``DEFAULT_TABLE_SIZE_M``. Real trials: no table.
+* hand base pose (world): ``params["hand_base_pos_m"]`` (3,) m + ``params["hand_base_quat_xyzw"]`` (4,).
+  Otherwise the ``twin.sim.world.hand_mount`` convention of ``WorldConfig`` (palm down, palm pad centre
+  at (0, 0, ``palm_height_m``) above the rest table top at z = 0, pitched by ``hand_pitch_deg``), with
+  those two values taken from ``params["world"]`` (the trial's WorldConfig) when present and the
+  WorldConfig defaults otherwise (if those values are rejected, ``DEFAULT_HAND_POS_M`` /
+  ``DEFAULT_HAND_QUAT_XYZW``, the WorldConfig defaults: 0.105 m, 5 deg). Real trials use the same
+  default pose.
+* table: top centre ``sim.table_pos_m[t]`` (so a retracting table moves); size
+  ``params["table_size_m"]`` (3,) m full extents, else ``DEFAULT_TABLE_SIZE_M``. Real trials: no table.
 * object: ``twin.sim.objects.load_object_spec(meta.object)``: rigid -> ``visual_mesh()`` at
   ``sim.object_pose[t]``; soft -> a mesh over ``sim.object_nodes_m[t]`` with ``render_faces()``
-  (rebuilt every tick). No spec: rigid -> a neutral box (``object_size_m`` from ``params``, else
-  ``DEFAULT_BOX_SIZE_M``) at the pose; soft -> the convex hull of the tick-0 nodes, reused as the
-  triangle list for every tick.
+  (rebuilt every tick). No spec: rigid -> a neutral box of ``DEFAULT_BOX_SIZE_M`` (or the size of a spec
+  whose mesh failed) at the pose; soft ->
+  the convex hull of the tick-0 nodes, reused as the triangle list for every tick.
+
+A value of the wrong shape or not finite counts as not recorded.
 """
 from __future__ import annotations
 
@@ -61,29 +64,17 @@ class ScenePlacement:
     hand_pos_m: tuple[float, float, float]
     hand_quat_xyzw: tuple[float, float, float, float]
     table_size_m: tuple[float, float, float]
-    box_size_m: tuple[float, float, float]
     hand_source: str
     table_source: str
 
 
-def _lookup(params: Any, key: str, depth: int = 0) -> Any:
-    """``params[key]`` or the first ``key`` found in nested tables (depth-first, insertion order)."""
-    if not isinstance(params, dict) or depth > 6:
-        return None
-    if key in params:
-        return params[key]
-    for v in params.values():
-        found = _lookup(v, key, depth + 1)
-        if found is not None:
-            return found
-    return None
-
-
-def _world_mount(params: dict) -> tuple[tuple, tuple] | None:
-    """Pose from ``twin.sim.world.hand_mount`` with palm_height_m / hand_pitch_deg from ``params``."""
+def _world_mount(world: Any) -> tuple[tuple, tuple] | None:
+    """Pose from ``twin.sim.world.hand_mount`` with ``palm_height_m`` (m) / ``hand_pitch_deg`` (deg) from
+    ``world`` (a trial's recorded WorldConfig, ``params["world"]``) where it has them."""
+    world = world if isinstance(world, dict) else {}
     over = {}
     for k in ("palm_height_m", "hand_pitch_deg"):
-        v = _lookup(params, k)
+        v = world.get(k)
         if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
             over[k] = float(v)
     try:
@@ -104,24 +95,20 @@ def _vec(v: Any, n: int) -> tuple[float, ...] | None:
 
 
 def scene_placement(params: dict) -> ScenePlacement:
-    """Hand base / table / box sizes from ``params`` (see module docstring) with defaults."""
+    """Hand base pose and table size from a trial's ``meta.params`` (see the module docstring), with defaults."""
     params = params or {}
-    pos = _vec(_lookup(params, "hand_base_pos_m"), 3)
-    quat = _vec(_lookup(params, "hand_base_quat_xyzw"), 4)
-    pose = _vec(_lookup(params, "hand_base_pose"), 7)
-    if pose is not None and pos is None:
-        pos, quat = pose[:3], pose[3:]
+    pos = _vec(params.get("hand_base_pos_m"), 3)
+    quat = _vec(params.get("hand_base_quat_xyzw"), 4)
     src = "params"
     if pos is None:
-        mount = _world_mount(params)
+        mount = _world_mount(params.get("world"))
         pos, quat = mount if mount is not None else (DEFAULT_HAND_POS_M, DEFAULT_HAND_QUAT_XYZW)
         src = "default"
     if quat is None or np.linalg.norm(quat) < 1e-9:
         quat = DEFAULT_HAND_QUAT_XYZW
-    table = _vec(_lookup(params, "table_size_m"), 3)
-    box = _vec(_lookup(params, "object_size_m"), 3)
+    table = _vec(params.get("table_size_m"), 3)
     return ScenePlacement(hand_pos_m=tuple(pos), hand_quat_xyzw=tuple(quat), table_size_m=table or DEFAULT_TABLE_SIZE_M,
-                          box_size_m=box or DEFAULT_BOX_SIZE_M, hand_source=src,
+                          hand_source=src,
                           table_source="params" if table else "default")
 
 
@@ -238,7 +225,7 @@ class Scene:
                 self.warnings.append(f"object {meta.object!r}: visual mesh failed ({exc}); drawing a neutral box")
                 vs = -1
         if vs < 0:
-            size = self.placement.box_size_m
+            size = DEFAULT_BOX_SIZE_M  # (3,) m
             if spec is not None and _vec(getattr(spec, "size_m", None), 3) is not None:
                 size = _vec(spec.size_m, 3)
             half = [s / 2 for s in size]
