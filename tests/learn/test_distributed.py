@@ -16,11 +16,11 @@ def _global_batch():
     """4 synthetic sequences of different lengths (so shards pad differently from the whole batch)."""
     from twin.hand import load_hand
     from twin.learn.data import sequence_from_trial
-    from twin.learn.synthetic import synthetic_trial
+    from twin.data.synthetic import synthetic_trial
     from twin.learn.train import fit_normalizer
 
     spec = load_hand()
-    seqs = [sequence_from_trial(synthetic_trial(spec, n_ticks=n, seed=i, object=("corrugated_box", "sponge")[i % 2]),
+    seqs = [sequence_from_trial(synthetic_trial(n, spec=spec, seed=i, object=("corrugated_box", "sponge")[i % 2]),
                                 spec) for i, n in enumerate((14, 9, 12, 7))]
     return seqs, fit_normalizer(seqs)
 

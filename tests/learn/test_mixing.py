@@ -71,10 +71,10 @@ def test_collate_pads_without_repeating(trial_dirs, hand):
 
 def test_failed_demonstrations_are_left_out_of_training_unless_kept(tmp_path, hand):
     from twin.core.trial import write_trial
-    from twin.learn.synthetic import synthetic_trial
+    from twin.data.synthetic import synthetic_trial
 
     for k, ok in enumerate([True, True, False, True, False, None]):  # None: never evaluated (real)
-        tr = synthetic_trial(hand, n_ticks=20, object="box", seed=k)
+        tr = synthetic_trial(20, spec=hand, object="box", seed=k)
         if ok is not None:
             tr.meta.success = {"success": ok, "aligned": ok, "held": ok}
         write_trial(tr, tmp_path / "mix" / f"t{k}.h5")

@@ -100,10 +100,10 @@ def test_autocast_path_matches_fp32(hand):
     """The mixed-precision code path (bf16 autocast, as on CUDA; exercised here on CPU) is finite and close."""
     from twin.learn.data import collate, sequence_from_trial
     from twin.learn.model import build_model
-    from twin.learn.synthetic import synthetic_trial
+    from twin.data.synthetic import synthetic_trial
     from twin.learn.train import batch_to_device, compute_loss
 
-    seqs = [sequence_from_trial(synthetic_trial(hand, n_ticks=16, seed=i), hand) for i in range(2)]
+    seqs = [sequence_from_trial(synthetic_trial(16, spec=hand, seed=i), hand) for i in range(2)]
     t = batch_to_device(collate(seqs, fit_normalizer(seqs)), torch.device("cpu"))
     torch.manual_seed(0)
     m = build_model()

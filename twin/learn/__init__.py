@@ -8,6 +8,6 @@
 * ``train``      ``twin train --config training/<name>.toml`` (``TrainConfig``, ``train``).
 * ``policy``     ``PolicyController`` / ``load_policy`` (the Controller protocol; no PyBullet).
 * ``analysis``   ``twin analyze``: attention per finger (Fig. 6), PCA of the LSTM state (Figs. 5, 7).
-* ``synthetic``  structured synthetic trials for tests / bench / the smoke config.
+* ``synthetic``  synthetic trial sets on disk (``twin.data.synthetic``'s trials) for the smoke config.
 Heavy imports (torch) happen in the submodules only.
 """

@@ -60,17 +60,18 @@ def training_bench(batch: int, ticks: int, reps: int, threads: int = 1, seed: in
     variant time), ``losses_match`` (fast fp32 equals the reference to rtol 1e-6), ``bf16_loss_3_sig``
     (the bf16 loss equals the reference to 3 significant digits).
     """
+    from twin.data.synthetic import synthetic_trial
     from twin.hand import load_hand
     from twin.learn.data import collate, sequence_from_trial
     from twin.learn.model import ModelConfig, TactileModel
-    from twin.learn.synthetic import OBJECTS, synthetic_trial
+    from twin.learn.synthetic import OBJECTS
     from twin.learn.train import batch_to_device, compute_loss, fit_normalizer
 
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         spec = load_hand()
-        seqs = [sequence_from_trial(synthetic_trial(spec, n_ticks=ticks, object=OBJECTS[i % 4],
+        seqs = [sequence_from_trial(synthetic_trial(ticks, spec=spec, object=OBJECTS[i % 4],
                                                     orientation_deg=45.0 * (1 + i % 3), seed=seed + i), spec)
                 for i in range(batch)]
         norm = fit_normalizer(seqs)
@@ -112,12 +113,12 @@ def training_bench(batch: int, ticks: int, reps: int, threads: int = 1, seed: in
 def policy_latency(quick: bool) -> dict:
     """Per-tick latency of ``PolicyController.act`` (closed-loop ratio 0.5, 1 thread), untrained weights."""
     from twin.core.observation import Observation
+    from twin.data.synthetic import synthetic_trial
     from twin.hand import load_hand
     from twin.learn.checkpoint import save_checkpoint, save_model_config
     from twin.learn.data import sequence_from_trial
     from twin.learn.model import ModelConfig, TactileModel
     from twin.learn.policy import PolicyController
-    from twin.learn.synthetic import synthetic_trial
     from twin.learn.train import fit_normalizer
 
     spec = load_hand()
@@ -125,7 +126,7 @@ def policy_latency(quick: bool) -> dict:
     torch.manual_seed(0)
     cfg = ModelConfig(kind="vit_lstm", alive=[bool(a) for a in spec.tokens.alive])
     model = TactileModel(cfg)
-    tr = synthetic_trial(spec, n_ticks=60 if quick else 200, seed=99)
+    tr = synthetic_trial(60 if quick else 200, spec=spec, seed=99)
     norm = fit_normalizer([sequence_from_trial(tr, spec)])
     with tempfile.TemporaryDirectory() as td:
         ck = Path(td) / "bench.pt"

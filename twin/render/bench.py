@@ -1,8 +1,8 @@
 """`twin bench --only render`: frames per second at 640 x 480, 1 vs 2 workers, in the same run.
 
-A synthetic sim trial (hand flexing, a box sliding on the table, a few pressed taxels) is rendered
-end to end (scene rebuild + tiny renderer + overlays + H.264 encode) with ``workers=1`` and
-``workers=2``; ``speedup_2w`` is their ratio. Process start-up (spawn) is included, so short trials
+A synthetic sim trial (``twin.data.synthetic``: the hand flexing, a box dragged over the table, the
+taxels pressed as the fingers flex) is rendered end to end (scene rebuild + tiny renderer + overlays +
+H.264 encode) with ``workers=1`` and ``workers=2``; ``speedup_2w`` is their ratio. Process start-up (spawn) is included, so short trials
 gain less. ``cpu_parallel_ceiling_2p`` is a control taken in the same run: the speed-up of a pure
 Python busy loop on 2 processes vs 1, i.e. how much of a second core this machine gives right now
 (on a shared box it can be ~1.0, and then ``speedup_2w`` cannot exceed it).
@@ -17,33 +17,6 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
-
-
-def synthetic_trial(T: int, seed: int = 0):
-    """A (T,)-tick sim trial with moving joints, a sliding box and pressed taxels (deterministic)."""
-    from twin.core.trial import SimState, Trial, TrialMeta
-    from twin.hand import load_hand
-
-    hand = load_hand()
-    rng = np.random.default_rng(seed)
-    s = np.linspace(0.0, 1.0, T)[:, None]
-    q = (hand.home_rad + 0.5 * np.sin(2 * np.pi * s) * (hand.upper_rad - hand.lower_rad) * 0.3).astype(np.float32)
-    q = np.clip(q, hand.lower_rad, hand.upper_rad).astype(np.float32)
-    counts = np.empty((T, 368, 3), np.uint16)
-    counts[...] = (32725, 32787, 36535)
-    counts += rng.integers(0, 3, size=counts.shape, dtype=np.uint16)
-    pressed = rng.choice(368, 40, replace=False)
-    counts[:, pressed, 2] += (1500 * np.sin(np.pi * s)).astype(np.uint16)
-    pose = np.zeros((T, 7))
-    pose[:, 0] = 0.04 * s[:, 0]
-    pose[:, 2] = 0.025
-    pose[:, 6] = 1.0
-    meta = TrialMeta(domain="sim", object="corrugated_box", orientation_deg=0.0, seed=seed, controller="bench")
-    return Trial(time_s=np.arange(T) / 20.0, joint_pos_rad=q, joint_vel_rad_s=np.zeros_like(q), leader_rad=q,
-                 tactile_counts=counts, meta=meta,
-                 sim=SimState(object_pose=pose, table_pos_m=np.zeros((T, 3), np.float32)))
 
 
 def _busy(n: int) -> int:
@@ -112,8 +85,10 @@ def bench(quick: bool = False) -> dict:
     from twin.render.config import RenderConfig
     from twin.render.core import render_trial
 
+    from twin.data.synthetic import synthetic_trial
+
     T = 60 if quick else 200
-    trial = synthetic_trial(T)
+    trial = synthetic_trial(T, object="corrugated_box", orientation_deg=0.0)
     out: dict = {"ticks": T, "resolution": "640x480",
                  "cpu_parallel_ceiling_2p": round(cpu_parallel_ceiling(1_500_000 if quick else 3_000_000), 3)}
     with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():
