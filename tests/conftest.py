@@ -17,12 +17,23 @@ os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in os.environ.
 # Time in the tests. The joints' motion is checked on the emulated hand's own clock
 # (``AllegroEmulator(lockstep=True)``: it waits for each PD reply), so those checks do not depend on
 # how busy the machine is; a late host is scheduled on that clock (``hold_torque``), not left to luck.
-# What must be timed on the wall clock (the 100 ms watchdogs, the 20 Hz pacing, reconnect back-off)
-# sits in one group, ``@pytest.mark.xdist_group("realtime")``, whose tests run one after another on one
-# worker under ``pytest -n 2`` (``--dist loadgroup`` in pyproject.toml); the tests that start several
-# processes are in it too, so they never share the 2 cores with a watchdog check. Each wall-clock bound
-# states its slack where it is asserted. ``tests/stress.sh`` runs the suite repeatedly beside busy
-# processes and counts failures per test.
+# The tactile client's receive times and ages are checked on a clock the test moves by hand
+# (``XelaClient(clock=...)``, ``tests/backends/_peers.ManualClock``). Tests that are not about the
+# watchdog run with a load-tolerant one (0.5 s). What must be timed on the wall clock (the 100 ms
+# watchdogs, the 20 Hz pacing, a timeout) is marked ``@pytest.mark.wallclock``; those tests run one
+# after another on one worker under ``pytest -n 2`` (they form the xdist group "wallclock", with
+# ``--dist loadgroup`` in pyproject.toml), and the tests that start several processes
+# (``@pytest.mark.processes``) join that group, so they never share the 2 cores with a wall-clock
+# check. Each wall-clock bound states its slack where it is asserted. ``tests/stress.sh`` runs the
+# suite repeatedly beside busy processes and counts failures per test.
+WALLCLOCK_GROUP = "wallclock"
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Put the ``wallclock`` and ``processes`` tests in one xdist group (see the note above)."""
+    for item in items:
+        if item.get_closest_marker("wallclock") or item.get_closest_marker("processes"):
+            item.add_marker(pytest.mark.xdist_group(WALLCLOCK_GROUP))
 
 
 def shared_dir() -> Path:

@@ -1,4 +1,5 @@
-"""Test helpers shared by the hardware-free backend tests: a CAN bus recorder and a polling wait."""
+"""Test helpers shared by the hardware-free backend tests: a CAN bus recorder, a polling wait and a clock
+that moves only when the test says so."""
 from __future__ import annotations
 
 import threading
@@ -45,3 +46,16 @@ def wait_until(pred, timeout_s=3.0):
             return True
         time.sleep(0.005)
     return pred()
+
+
+class ManualClock:
+    """A clock (s) for ``XelaClient(clock=...)``: ``clock()`` reads it; it moves only by ``advance(dt_s)``."""
+
+    def __init__(self, t0_s: float = 1000.0):
+        self.t_s = float(t0_s)
+
+    def __call__(self) -> float:
+        return self.t_s
+
+    def advance(self, dt_s: float) -> None:
+        self.t_s += float(dt_s)

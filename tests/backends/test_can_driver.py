@@ -21,9 +21,10 @@ from twin.backends.allegro_can import AllegroCAN, HardwareFault
 from _peers import BusRecorder, wait_until
 from twin.backends.emulators import AllegroEmulator
 
-pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests/conftest.py
-
 COUNT = 333.3 / 65536 * math.pi / 180  # rad per count (Allegro SDK, AllegroHandDrv.cpp)
+# Tests that are not about the watchdog's timing run with a load-tolerant one: a process starved on a
+# busy machine can miss the 3 ms position stream for more than the default 0.1 s (see tests/conftest.py).
+TOLERANT_WATCHDOG_S = 0.5
 
 
 @contextmanager
@@ -44,21 +45,22 @@ def _rig(hand, lockstep: bool, watchdog_s: float = 0.1):
 @pytest.fixture
 def rig(hand):
     """Driver, emulated hand in lockstep (its motion does not depend on the load) and a sniffer."""
-    with _rig(hand, lockstep=True) as r:
+    with _rig(hand, lockstep=True, watchdog_s=TOLERANT_WATCHDOG_S) as r:
         yield r
 
 
 @pytest.fixture
 def wall_rig(hand):
-    """As ``rig`` with the emulated hand on the wall clock, for the watchdog's timing."""
+    """Driver with the default 0.1 s watchdog and the emulated hand on the wall clock, for the watchdog's
+    timing (``wallclock`` tests)."""
     with _rig(hand, lockstep=False) as r:
         yield r
 
 
 @pytest.fixture
 def pd_rig(hand):
-    """As ``rig``, PD holding the pose it found, with a watchdog that scheduled late hosts do not trip."""
-    with _rig(hand, lockstep=True, watchdog_s=0.5) as (emu, drv, rec):
+    """As ``rig``, PD holding the pose it found (scheduled late hosts do not trip its watchdog)."""
+    with _rig(hand, lockstep=True, watchdog_s=TOLERANT_WATCHDOG_S) as (emu, drv, rec):
         drv.servo_on()
         drv.set_periodic_read(3)
         st = drv.wait_for_state(2.0)
@@ -151,6 +153,7 @@ def test_malformed_can_frames_are_counted_and_ignored(rig, hand):
     assert np.abs(drv.latest().q_rad).max() < 3.0  # the foreign 30000-count frame was not used
 
 
+@pytest.mark.wallclock
 def test_vanished_hand_trips_watchdog_zero_torque_then_servo_off(wall_rig, hand):
     emu, drv, rec = wall_rig
     drv.servo_on()

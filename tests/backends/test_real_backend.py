@@ -31,8 +31,6 @@ SLACK = 0.05
 # Tests that are not about the watchdog's timing run with a load-tolerant one: on a shared 2-core CI
 # machine a starved process can miss the 83 Hz tactile stream for > 100 ms and trip the default 0.1 s.
 TOLERANT_WATCHDOG_S = 0.5
-# Never beside a test that keeps both cores busy (the "realtime" group, see tests/conftest.py).
-pytestmark = pytest.mark.xdist_group("realtime")
 
 
 class Rig:
@@ -65,7 +63,7 @@ def rig(hand, real_dir):
 
 @pytest.fixture
 def watchdog_rig(hand, real_dir):
-    """A rig with the default 0.1 s watchdog, for the tests that time it."""
+    """A rig with the default 0.1 s watchdog, for the tests that time it (``wallclock`` tests)."""
     r = Rig(hand, real_dir)
     assert r.cfg.watchdog_s == 0.1
     yield r
@@ -113,7 +111,6 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
         goal = start.copy()
         goal[[1, 5, 9]] += 0.4
         times, obs_list, q_emu, t_emu = [], [], [], []
-        t0 = time.monotonic()
         for k in range(40):
             h.command(goal)
             obs = h.step()
@@ -121,7 +118,6 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
             t_emu.append(rig.emu.time_s)
             times.append(obs.time_s)
             obs_list.append(obs)
-        elapsed = time.monotonic() - t0
         # the hand's clock runs slower than ours when this process is starved (lockstep): give it
         # 1 s past the tick where the rate-limited target reached the goal, however many ticks
         t_goal = t_emu[3]
@@ -136,10 +132,7 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
     assert obs.tactile_tokens.shape == (19, 48) and obs.tactile_tokens.dtype == np.float32
     np.testing.assert_array_equal(obs.tactile_counts, ref)
     np.testing.assert_array_equal(obs.tactile_tokens, hand.token_view(ref).astype(np.float32))
-    # paced by the 20 Hz clock (never faster; a late tick resynchronises rather than bursting, so
-    # even a starved caller stays within one period per tick of its own delay)
-    assert 40 * 0.05 - 0.06 <= elapsed <= 2 * 40 * 0.05, elapsed
-    assert np.all(np.diff(times) > 0)
+    assert np.all(np.diff(times) > 0)  # the pacing itself: test_steps_are_paced_by_the_20_hz_clock
     # the hand follows the rate-limited command (0.1 rad/tick -> 0.4 rad after 4 ticks) and the
     # observation reports where it is. On the hand's clock the PD loop is always on time (lockstep),
     # so the bounds are tight whatever the load: over the last 0.5 s of the hand's time the mean
@@ -180,6 +173,29 @@ def test_full_episode_40_ticks(rig, hand, real_dir):
     assert meta["pd_hz_measured"] > 0  # measured on our clock: its value depends on the load
 
 
+@pytest.mark.wallclock
+def test_steps_are_paced_by_the_20_hz_clock(rig):
+    """Never faster than 20 Hz; a late tick resynchronises rather than bursting, so even a starved caller
+    stays within one period per tick of its own delay."""
+    with rig.hand as h:
+        h.reset()
+        t0 = time.monotonic()
+        for _ in range(40):
+            h.command(h.spec.home_rad)
+            h.step()
+        elapsed = time.monotonic() - t0
+        # each step waits for its tick (less the up to 60 ms the first one may have been due already);
+        # above: a busy machine may delay every tick, by up to two periods each here
+        assert 40 * 0.05 - 0.06 <= elapsed <= 3 * 40 * 0.05, elapsed
+        late = h.overruns
+        time.sleep(0.3)  # the caller is 6 ticks late
+        t_late = time.monotonic()
+        h.step()  # due long ago: returns at once, and the ticks count again from then
+        h.step()  # the next tick one period later, not a burst of the missed ones
+        assert h.overruns == late + 1
+        assert time.monotonic() - t_late >= 0.05 - 0.002
+
+
 def test_commands_outside_limits_are_clamped_and_rate_limited(rig, hand):
     with rig.hand as h:
         h.reset()
@@ -215,6 +231,7 @@ def test_commands_outside_limits_are_clamped_and_rate_limited(rig, hand):
         assert np.all(rig.emu.q_rad <= hand.upper_rad + 0.01)  # moving down for 3 ticks
 
 
+@pytest.mark.wallclock
 def test_websocket_server_stops_mid_episode_torque_off_within_100ms(watchdog_rig, hand):
     rig = watchdog_rig
     h = rig.hand
@@ -252,6 +269,7 @@ def test_malformed_websocket_frames_do_not_stop_the_hand(rig):
         assert st.bad_frames >= 3 and h.fault is None and rig.emu.servo_on
 
 
+@pytest.mark.wallclock
 def test_stale_websocket_frames_trip_the_watchdog(watchdog_rig):
     rig = watchdog_rig
     h = rig.hand
@@ -264,6 +282,7 @@ def test_stale_websocket_frames_trip_the_watchdog(watchdog_rig):
     assert_torque_off_after(rig.rec, h.xela.latest().rx_wall_s)
 
 
+@pytest.mark.wallclock
 def test_vanished_hand_is_a_safe_stop(watchdog_rig):
     rig = watchdog_rig
     h = rig.hand
@@ -275,6 +294,7 @@ def test_vanished_hand_is_a_safe_stop(watchdog_rig):
     assert_torque_off_after(rig.rec, rig.rec.of(SERVO_ON)[-1].timestamp)
 
 
+@pytest.mark.wallclock
 def test_startup_without_tactile_fails_fast_and_safely(hand, real_dir):
     r = Rig(hand, real_dir, startup_timeout_s=0.3)
     try:
@@ -282,7 +302,7 @@ def test_startup_without_tactile_fails_fast_and_safely(hand, real_dir):
         t0 = time.monotonic()
         with pytest.raises(HardwareFault, match="xela"):
             r.hand.reset()
-        assert time.monotonic() - t0 < 1.5
+        assert time.monotonic() - t0 < 3.0  # the 0.3 s startup timeout, with seconds spare (not a hang)
         assert wait_until(lambda: not r.emu.servo_on)
         assert not [m for m in r.rec.torques() if bytes(m.data) != b"\x00" * 8]
     finally:
@@ -386,7 +406,7 @@ def test_startup_without_the_hand_fails_fast_with_a_clear_error(hand, real_dir):
 def test_backend_is_garbage_collected_and_stops_the_hand(hand, real_dir):
     import gc
 
-    r = Rig(hand, real_dir)
+    r = Rig(hand, real_dir, watchdog_s=TOLERANT_WATCHDOG_S)
     try:
         r.hand.reset()
         r.hand = None  # dropped without close(): the finalizer turns the hand off

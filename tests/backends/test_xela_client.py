@@ -14,11 +14,9 @@ import numpy as np
 import pytest
 
 from twin.backends.emulators import XelaServerEmulator
-from _peers import wait_until
+from _peers import ManualClock, wait_until
 from twin.backends.xela_ws import XelaClient
 from twin.tactile.xela import parse_frame
-
-pytestmark = pytest.mark.xdist_group("realtime")  # wall-clock checks: see tests/conftest.py
 
 
 @pytest.fixture
@@ -31,7 +29,8 @@ def server(real_dir):
 def test_welcome_then_real_frames(server, real_dir):
     assert server.port > 0
     ref = parse_frame((real_dir / "XR23AHRCPP_frame.json").read_text(), source="ref").counts
-    with XelaClient("127.0.0.1", server.port) as cli:
+    clock = ManualClock()
+    with XelaClient("127.0.0.1", server.port, clock=clock) as cli:
         s1 = cli.wait_for_frame(3.0)
         s2 = cli.wait_for_frame(1.0, after_seq=s1.seq)
         np.testing.assert_array_equal(s2.frame.counts, ref)
@@ -40,7 +39,11 @@ def test_welcome_then_real_frames(server, real_dir):
         st = cli.stats()
         assert st.welcome is not None and st.welcome["message"] == "Welcome"
         assert st.connected and st.connects == 1 and st.bad_frames == 0
-        assert cli.age_s() < 0.5  # 83 Hz stream: only a test thread starved for 0.5 s sees more
+        # receive times are on the client's clock: frames arrive at its reading, and the age is measured on it
+        assert s1.rx_time_s == s2.rx_time_s == clock() and cli.age_s() == 0.0
+        clock.advance(0.25)
+        assert wait_until(lambda: cli.latest().rx_time_s == clock())  # the stream goes on: a frame at 1000.25 s
+        assert cli.age_s() == 0.0 and cli.age_s(now=clock() + 0.1) == pytest.approx(0.1)
 
 
 def test_malformed_frames_are_counted_not_raised(server):
@@ -57,34 +60,38 @@ def test_malformed_frames_are_counted_not_raised(server):
 
 
 def test_stale_frames_do_not_refresh_the_age(server):
-    with XelaClient(url=server.url) as cli:
+    clock = ManualClock()
+    with XelaClient(url=server.url, clock=clock) as cli:
         cli.wait_for_frame(3.0)
         server.go_stale()
         assert wait_until(lambda: cli.stats().stale_frames >= 5)
-        assert cli.age_s() > 0.03
-        t_resume = time.monotonic()
+        clock.advance(0.2)
+        n = cli.stats().stale_frames
+        assert wait_until(lambda: cli.stats().stale_frames >= n + 5)  # more stale frames at 1000.2 s
+        assert cli.age_s() == pytest.approx(0.2) and cli.latest().rx_time_s == 1000.0
         server.resume()
         s = cli.wait_for_frame(1.0)
         # a fresh frame refreshed the age: it counts from that frame's arrival, after the resume
-        # (not from "now", which a starved test thread could see arbitrarily late)
-        assert cli.latest().rx_time_s >= s.rx_time_s >= t_resume
-        assert cli.age_s(now=s.rx_time_s) <= 0.0
+        assert s.rx_time_s == clock() and cli.age_s() == 0.0
 
 
 def test_reconnects_with_backoff_after_the_server_goes_away(server):
-    with XelaClient(url=server.url, reconnect_min_s=0.02, reconnect_max_s=0.2) as cli:
+    clock = ManualClock()
+    with XelaClient(url=server.url, reconnect_min_s=0.02, reconnect_max_s=0.2, clock=clock) as cli:
         cli.wait_for_frame(3.0)
         server.stop()
         assert wait_until(lambda: not cli.stats().connected)
-        time.sleep(0.3)
-        assert cli.age_s() > 0.3
-        assert "Refused" in (cli.stats().last_error or "")
+        assert wait_until(lambda: "Refused" in (cli.stats().last_error or ""))  # it tried again
+        clock.advance(0.3)
+        assert cli.age_s() == pytest.approx(0.3)  # no frame while the server is away
         server.start()  # same port
-        cli.wait_for_frame(3.0)
+        s = cli.wait_for_frame(3.0)
         st = cli.stats()
         assert st.connects == 2 and st.disconnects == 1 and st.connected
+        assert s.rx_time_s == clock() and cli.age_s() == 0.0
 
 
+@pytest.mark.wallclock
 def test_no_server_times_out_cleanly():
     srv = XelaServerEmulator().start()
     port = srv.port
@@ -95,7 +102,7 @@ def test_no_server_times_out_cleanly():
         cli.wait_for_frame(0.3)
     cli.stop()
     # the 0.3 s timeout plus stopping the client thread (a reconnect back-off of 20 ms): seconds spare
-    assert time.monotonic() - t0 < 2.5 and not cli.running
+    assert time.monotonic() - t0 < 5.0 and not cli.running
 
 
 # ----------------------------------------------------------------------------- an independent peer

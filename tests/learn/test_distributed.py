@@ -56,7 +56,7 @@ def _worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
         dist.destroy_process_group()
 
 
-@pytest.mark.xdist_group("realtime")
+@pytest.mark.processes
 def test_two_gloo_processes_give_the_single_process_gradient(tmp_path):
     import torch.multiprocessing as mp
 
@@ -76,7 +76,7 @@ def test_two_gloo_processes_give_the_single_process_gradient(tmp_path):
             assert err <= 1e-6 * max(float(g.abs().max()), 1e-12), (rank, n, err, float(g.abs().max()))
 
 
-@pytest.mark.xdist_group("realtime")
+@pytest.mark.processes
 def test_torchrun_two_processes_train_like_one(tmp_path, trial_dirs):
     """``torchrun --nproc_per_node 2 -m twin.learn.train``: one summary, and the first step's global
     loss equals that of a single process on the same batch."""

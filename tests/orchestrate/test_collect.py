@@ -63,7 +63,7 @@ def test_filenames_and_plans():
     assert all(len({t.seed for t in paper if t.object == o}) == 60 for o in ("corrugated_box", "sponge"))
 
 
-@pytest.mark.xdist_group("realtime")  # two worker processes
+@pytest.mark.processes  # two worker processes
 def test_collect_pool_resume_and_failures(tmp_path: Path, monkeypatch):
     monkeypatch.setenv("TWIN_DUMMY_FAIL_SEED", "2")
     tasks = plan_tasks(["sponge", "corrugated_box"], [45, 90], 3)
@@ -106,14 +106,14 @@ def test_collect_rejects_bad_runner_output_and_conflicts(tmp_path: Path):
         collect(t, tmp_path / "x", runner="no_such_module_xyz:run", progress=False)
 
 
-@pytest.mark.xdist_group("realtime")  # two worker processes
+@pytest.mark.processes  # two worker processes
 def test_worker_crash_is_contained(tmp_path: Path):
     tasks = plan_tasks("sponge", 90, 2) + plan_tasks("sponge", 45, 1, options={"crash": True})
     rep = collect(tasks, tmp_path, runner=RUNNER, workers=2, progress=False)
     assert len(rep.done) == 2 and list(rep.failed) == [tasks[2].filename()] and "died" in rep.failed[tasks[2].filename()]
 
 
-@pytest.mark.xdist_group("realtime")  # two worker processes
+@pytest.mark.processes  # two worker processes
 def test_kill_and_restart_cli(tmp_path: Path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "twin", "collect", "--out", str(out), "--objects", "sponge", "corrugated_box",
@@ -150,7 +150,7 @@ def test_cli_dry_run_paper():
     assert len(names) == 240 and names[0] == "corrugated_box_045deg_s0000.h5"
 
 
-@pytest.mark.xdist_group("realtime")  # two worker processes
+@pytest.mark.processes  # two worker processes
 def test_ray_local(tmp_path: Path):
     pytest.importorskip("ray")
     tasks = plan_tasks("pet_bottle_bag", [45, 135], 2)

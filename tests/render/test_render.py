@@ -139,7 +139,7 @@ def test_same_trial_same_file(sim_trial_path, sim_video, tmp_path):
     assert rep2.path.read_bytes() == rep1.path.read_bytes()  # and byte-identical
 
 
-@pytest.mark.xdist_group("realtime")  # two render processes
+@pytest.mark.processes  # two render processes
 def test_workers_give_the_same_file(sim_trial_path, sim_video, tmp_path):
     rep1, _ = sim_video
     cfg = RenderConfig(progress=False, workers=2, chunk_ticks=5)

@@ -26,6 +26,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 from twin.tactile.xela import MAX_FRAME_BYTES, N_TAXELS, FrameError, XelaFrame, parse_frame
 
@@ -66,7 +67,8 @@ def _connect_kwargs() -> dict:
 
 @dataclass(frozen=True)
 class XelaSample:
-    """The latest good frame; ``rx_time_s`` host monotonic receive time, ``rx_wall_s`` time.time()."""
+    """The latest good frame; ``rx_time_s`` receive time on the client's ``clock`` (s; host monotonic by
+    default), ``rx_wall_s`` time.time()."""
 
     frame: XelaFrame
     seq: int
@@ -99,12 +101,16 @@ class XelaClient:
     more than that (only meaningful when the server runs on a synchronised clock); 0 disables.
     ``expected_model`` (e.g. ``"XR23AHRCPP"``, see :func:`expected_model`): frames of any other
     sensor model are bad frames; None accepts every model. ``resync_after``: see the module doc.
+    ``clock`` (s): what receive times (``XelaSample.rx_time_s``) and :meth:`age_s` are measured on;
+    default ``time.monotonic``, the clock of the CAN driver's watchdog. The timeouts of
+    :meth:`wait_for_frame` are wall time whatever the clock.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, url: str | None = None,
                  n_taxels: int = N_TAXELS, sensor: str = "1", open_timeout_s: float = 1.0,
                  reconnect_min_s: float = 0.05, reconnect_max_s: float = 1.0, max_clock_skew_s: float = 0.0,
-                 expected_model: str | None = None, resync_after: int = RESYNC_AFTER):
+                 expected_model: str | None = None, resync_after: int = RESYNC_AFTER,
+                 clock: Callable[[], float] = time.monotonic):
         if int(resync_after) < 1:
             raise ValueError(f"resync_after must be >= 1, got {resync_after}")
         self.url = url or f"ws://{host}:{int(port)}"
@@ -114,6 +120,7 @@ class XelaClient:
         self.open_timeout_s = float(open_timeout_s)
         self.reconnect_min_s, self.reconnect_max_s = float(reconnect_min_s), float(reconnect_max_s)
         self.max_clock_skew_s = float(max_clock_skew_s)
+        self.clock = clock
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._task: asyncio.Task | None = None
@@ -172,11 +179,12 @@ class XelaClient:
         return self._latest
 
     def age_s(self, now: float | None = None) -> float:
-        """Seconds (monotonic) since the latest good frame arrived; inf before the first."""
+        """Seconds since the latest good frame arrived, at ``now`` (default: the ``clock``'s reading); inf
+        before the first."""
         s = self._latest
         if s is None:
             return math.inf
-        return (time.monotonic() if now is None else now) - s.rx_time_s
+        return (self.clock() if now is None else now) - s.rx_time_s
 
     def wait_for_frame(self, timeout_s: float, after_seq: int | None = None) -> XelaSample:
         """Block until a good frame newer than ``after_seq`` (default: the current one) arrives.
@@ -314,6 +322,6 @@ class XelaClient:
         self._last_counter = frame.message
         with self._cv:
             self._seq += 1
-            self._latest = XelaSample(frame, self._seq, time.monotonic(), time.time())
+            self._latest = XelaSample(frame, self._seq, self.clock(), time.time())
             self._n["frames"] += 1
             self._cv.notify_all()
