@@ -16,11 +16,11 @@ def _global_batch():
     """4 synthetic sequences of different lengths (so shards pad differently from the whole batch)."""
     from twin.hand import load_hand
     from twin.learn.data import sequence_from_trial
-    from twin.learn.synthetic import synthetic_trial
+    from twin.data.synthetic import synthetic_trial
     from twin.learn.train import fit_normalizer
 
     spec = load_hand()
-    seqs = [sequence_from_trial(synthetic_trial(spec, n_ticks=n, seed=i, object=("corrugated_box", "sponge")[i % 2]),
+    seqs = [sequence_from_trial(synthetic_trial(n, spec=spec, seed=i, object=("corrugated_box", "sponge")[i % 2]),
                                 spec) for i, n in enumerate((14, 9, 12, 7))]
     return seqs, fit_normalizer(seqs)
 
@@ -56,7 +56,7 @@ def _worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
         dist.destroy_process_group()
 
 
-@pytest.mark.xdist_group("realtime")
+@pytest.mark.processes
 def test_two_gloo_processes_give_the_single_process_gradient(tmp_path):
     import torch.multiprocessing as mp
 
@@ -76,7 +76,7 @@ def test_two_gloo_processes_give_the_single_process_gradient(tmp_path):
             assert err <= 1e-6 * max(float(g.abs().max()), 1e-12), (rank, n, err, float(g.abs().max()))
 
 
-@pytest.mark.xdist_group("realtime")
+@pytest.mark.processes
 def test_torchrun_two_processes_train_like_one(tmp_path, trial_dirs):
     """``torchrun --nproc_per_node 2 -m twin.learn.train``: one summary, and the first step's global
     loss equals that of a single process on the same batch."""
