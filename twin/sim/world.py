@@ -63,16 +63,25 @@ class ObjectBody(NamedTuple):
     is_soft: bool
 
 
-def base_frame_pose(client_id: int, body_id: int) -> tuple[np.ndarray, np.ndarray]:
+def base_frame_pose(client_id: int, body_id: int, inertial_inverse: tuple | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """World pose (position (3,) m, quaternion xyzw (4,)) of a body's base URDF link frame.
 
     PyBullet reports the base pose of its inertial (centre-of-mass) frame; the URDF link frame is
-    that pose times the inverse of the local inertial offset (PyBullet's own transform calls)."""
+    that pose times the inverse of the local inertial offset (PyBullet's own transform calls).
+    ``inertial_inverse``: that inverse, :func:`base_inertial_inverse` of the body (read if None; a
+    caller that asks every sample reads it once)."""
     pos, quat = p.getBasePositionAndOrientation(body_id, physicsClientId=client_id)
-    local_pos, local_orn = p.getDynamicsInfo(body_id, -1, physicsClientId=client_id)[3:5]
-    inv_pos, inv_orn = p.invertTransform(local_pos, local_orn)
+    inv_pos, inv_orn = inertial_inverse if inertial_inverse is not None else base_inertial_inverse(client_id, body_id)
     pos, quat = p.multiplyTransforms(pos, quat, inv_pos, inv_orn)
     return np.asarray(pos), np.asarray(quat)
+
+
+def base_inertial_inverse(client_id: int, body_id: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The inverse (position (3,) m, quaternion xyzw (4,)) of a body's local base inertial frame, as
+    PyBullet's ``invertTransform`` gives it (fixed for a loaded body)."""
+    local_pos, local_orn = p.getDynamicsInfo(body_id, -1, physicsClientId=client_id)[3:5]
+    return p.invertTransform(local_pos, local_orn)
 
 
 def hand_mount(config: WorldConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -44,6 +44,7 @@ import numpy as np
 import pybullet as p
 
 from twin.hand import HandSpec
+from twin.sim.world import base_frame_pose, base_inertial_inverse
 from twin.tactile import kernels
 
 GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_MESH, GEOM_PLANE, GEOM_CAPSULE = 2, 3, 4, 5, 6, 7
@@ -168,14 +169,6 @@ def _compose(p1, q1, p2, q2) -> tuple[tuple[float, ...], tuple[float, ...]]:
     x, y, z = p2
     return ((p1[0] + r[0] * x + r[1] * y + r[2] * z, p1[1] + r[3] * x + r[4] * y + r[5] * z,
              p1[2] + r[6] * x + r[7] * y + r[8] * z), _qmul(q1, q2))
-
-
-def _invert(pos, q) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Inverse pose in double precision (PyBullet's ``invertTransform`` rounds to float32)."""
-    qi = (-q[0], -q[1], -q[2], q[3])
-    r = _rot_tuple(qi)
-    x, y, z = pos
-    return (-(r[0] * x + r[1] * y + r[2] * z), -(r[3] * x + r[4] * y + r[5] * z), -(r[6] * x + r[7] * y + r[8] * z)), qi
 
 
 def _norm(v: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -415,7 +408,7 @@ class ContactField:
         self._shapes: dict[int, _BodyGeom] = {}
         self._soft_rest: dict[int, _SoftRest] = {}
         self._stick: dict[int, _Stick | _RigidStick] = {}  # per body (rigid: views of the stacked state)
-        self._palm_inertial = _invert(*p.getDynamicsInfo(hand_id, -1, physicsClientId=client_id)[3:5])
+        self._palm_inertial_inverse = base_inertial_inverse(client_id, hand_id)
         self.last_world: tuple[np.ndarray, np.ndarray] | None = None
         self._local_stack = np.ascontiguousarray(
             np.concatenate([self.pos_local[:, :, None], self.frames_local], axis=2))  # (368, 3, 4)
@@ -484,9 +477,10 @@ class ContactField:
         return a[:, :3], a[:, 3:].reshape(-1, 3, 3)
 
     def _palm_pose(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """World pose (position (3,) m, quaternion xyzw) of the palm's URDF frame, from the base (inertial) pose."""
-        bp, bo = p.getBasePositionAndOrientation(self.hand, physicsClientId=self.cid)
-        return _compose(bp, bo, *self._palm_inertial)
+        """World pose (position (3,) m, quaternion xyzw (4,)) of the palm's URDF frame: the world's palm pose
+        (:func:`twin.sim.world.base_frame_pose`)."""
+        pos, orn = base_frame_pose(self.cid, self.hand, self._palm_inertial_inverse)
+        return tuple(pos.tolist()), tuple(orn.tolist())
 
     def taxel_world(self) -> tuple[np.ndarray, np.ndarray]:
         """World taxel positions (368, 3) m and frames (368, 3, 3) (columns sx, sy, n); also in ``last_world``."""
