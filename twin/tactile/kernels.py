@@ -251,44 +251,69 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
 
 
 @_jit
-def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps: np.ndarray, hyst: np.ndarray,
-                     band_half: float, rest: np.ndarray, baseline: np.ndarray, nominal: np.ndarray, y: np.ndarray,
-                     counts: np.ndarray, newtons: np.ndarray) -> None:
-    """One loaded transducer sample (see :meth:`twin.tactile.transducer.Transducer.sample`).
-
-    ``f`` (1104,) N, server order (368 taxels x 3 axes, flattened); ``perm3`` (1104,) the server index
-    of each grouped component; ``blocks`` (nb, 3) int (start in the grouped order, size 3 m, start in
-    the flat ``maps``), ``maps`` flat LSB/N (row-major (3 m, 3 m) per module block); ``hyst`` (1104,)
-    the play operator's state, ``band_half`` = hysteresis_frac / 2; ``rest`` (1104,) counts noise +
-    baseline + drift of this sample; ``baseline``, ``nominal`` (1104,) counts and LSB/N. Writes the new
-    state ``y`` (1104,) counts above rest, ``counts`` (1104,) uint16 and ``newtons`` (1104,) N.
-    """
-    lin = np.empty(f.shape[0])
-    x = np.empty(f.shape[0])
+def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray,
+               band_half: float, rest: np.ndarray, baseline: np.ndarray, nominal: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """One loaded transducer sample on flat (1104,) arrays (see :func:`transduce_sample`); returns the
+    counts and newtons (1104,); ``hyst`` is updated in place."""
+    n = f.shape[0]
+    dmax = 0
+    for b in range(blocks.shape[0]):
+        dmax = max(dmax, blocks[b, 1])
+    lin = np.zeros(n)
+    acc = np.empty(dmax)
+    nz_j = np.empty(dmax, np.int64)
+    nz_x = np.empty(dmax)
     for b in range(blocks.shape[0]):
         s, d, o = blocks[b, 0], blocks[b, 1], blocks[b, 2]
-        loaded = False
+        nz = 0
+        for j in range(d):
+            x = f[perm3[s + j]]
+            if x != 0.0:
+                nz_j[nz] = j
+                nz_x[nz] = x
+                nz += 1
         for i in range(d):
-            x[i] = f[perm3[s + i]]
-            if x[i] != 0.0:
-                loaded = True
+            acc[i] = 0.0
+        for q in range(nz):  # the block's map, column by column over the loaded inputs (ascending)
+            col = o + nz_j[q] * d
+            x = nz_x[q]
+            for i in range(d):
+                acc[i] += maps_t[col + i] * x
         for i in range(d):
-            acc = 0.0
-            if loaded:
-                row = maps[o + i * d:o + (i + 1) * d]
-                for j in range(d):
-                    acc += row[j] * x[j]
-            lin[perm3[s + i]] = acc
-    for t in range(f.shape[0]):
+            lin[perm3[s + i]] = acc[i]
+    counts = np.empty(n, np.uint16)
+    newtons = np.empty(n)
+    for t in range(n):
         v = lin[t]
         band = abs(v) * band_half
         h = max(hyst[t], v - band)
         h = min(h, v + band)
-        y[t] = h
+        hyst[t] = h
         c = np.rint(h + rest[t])
         c = min(max(c, 0.0), 65535.0)
         counts[t] = np.uint16(c)
         newtons[t] = (c - baseline[t]) / nominal[t]
+    return counts, newtons
+
+
+@_jit
+def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray,
+                     band_half: float, rest: np.ndarray, i: int, baseline: np.ndarray, nominal: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """One transducer sample (see :meth:`twin.tactile.transducer.Transducer.sample`): counts (368, 3)
+    uint16 and newtons (368, 3) N.
+
+    ``f`` (368, 3) N, server order; ``perm3`` (1104,) the flat server index of each grouped component;
+    ``blocks`` (nb, 3) int (start in the grouped order, size 3 m, start in the flat ``maps_t``),
+    ``maps_t`` flat LSB/N (each module block's (3 m, 3 m) map column-major); ``hyst`` (368, 3) the play
+    operator's state in counts above rest (updated in place), ``band_half`` = hysteresis_frac / 2;
+    ``rest`` (B, 368, 3) counts (noise + baseline + drift) of the samples drawn ahead, ``i`` this
+    sample's row; ``baseline``, ``nominal`` (1104,) counts and LSB/N.
+    """
+    c, nw = _transduce(f.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1),
+                       baseline, nominal)
+    return c.reshape(f.shape), nw.reshape(f.shape)
 
 
 @_jit
@@ -302,15 +327,14 @@ def predict_block(bits: np.ndarray, noise: np.ndarray, drift: np.ndarray, rest: 
     axis (LSB), ``baseline`` (1104,) counts; without ``stepping`` the drift stays ``d0``. Writes
     ``drift`` and ``rest`` (B, 1104) (noise + baseline + drift) for those samples."""
     B, n = noise.shape
-    for e in range(n):
-        ax = e % 3
-        d = d0[e]
-        for k in range(i, B):
+    d = d0.copy()
+    for k in range(i, B):  # sample by sample: contiguous rows
+        for e in range(n):
+            ax = e % 3
             if stepping:
-                d = d * a + (bits[k, e] * mul3[ax] - off3[ax])
-            drift[k, e] = d
-            rest[k, e] = noise[k, e] * std3[ax] + baseline[e] + d
-    return
+                d[e] = d[e] * a + (bits[k, e] * mul3[ax] - off3[ax])
+            drift[k, e] = d[e]
+            rest[k, e] = noise[k, e] * std3[ax] + baseline[e] + d[e]
 
 
 @_jit
@@ -424,8 +448,8 @@ def warm_up() -> float:
                 np.zeros(1, np.int64), np.zeros(1, np.int64),
                 act, np.zeros((1, 3, 369)), 4e-3, 1e-4, 2000.0, True, True, np.zeros((369, 3)), np.zeros((1, W)))
     z = np.zeros(3)
-    transduce_sample(z, np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9), z, 0.01, z, z, np.ones(3),
-                     np.zeros(3), np.zeros(3, np.uint16), np.zeros(3))
+    maps = (np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9))
+    transduce_sample(np.zeros((1, 3)), *maps, np.zeros((1, 3)), 0.01, np.zeros((1, 1, 3)), 0, z, np.ones(3))
     q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     taxel_poses(q, np.zeros(1, np.int64), np.zeros((1, 3, 4)), np.zeros((1, 3)), np.zeros((1, 3, 3)))
     nodes = np.random.default_rng(0).normal(size=(6, 3))

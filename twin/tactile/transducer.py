@@ -451,8 +451,8 @@ class Transducer:
 
     def _kernel_maps(self) -> tuple[np.ndarray, ...]:
         """:meth:`_blocks` for :func:`kernels.transduce_sample`: ``perm3`` (1104,), ``blocks`` (nb, 3)
-        int64 (start in the grouped order, 3 m, start in ``maps``), the flat maps, and the flat
-        baseline and nominal sensitivity (1104,) (cached with them)."""
+        int64 (start in the grouped order, 3 m, start in ``maps``), the flat maps (each block's
+        column-major), and the flat baseline and nominal sensitivity (1104,) (cached with them)."""
         blk = self._blk_cache or self._blocks()
         hit = getattr(self, "_kern_cache", None)
         if hit is None or hit[0] is not blk:
@@ -462,7 +462,7 @@ class Transducer:
                 for b in range(n):
                     rows.append((s + b * d, d, off))
                     off += d * d
-                flat.append(maps.reshape(-1))
+                flat.append(maps.transpose(0, 2, 1).reshape(-1))
             hit = self._kern_cache = (blk, np.ascontiguousarray(perm3, dtype=np.int64),
                                       np.array(rows, np.int64).reshape(-1, 3), np.ascontiguousarray(np.concatenate(flat)),
                                       np.ascontiguousarray(self.baseline, dtype=float).reshape(-1),
@@ -482,11 +482,40 @@ class Transducer:
         Ornstein-Uhlenbeck step over the time since the last sample (taken to 1 ns; none at the first
         sample or if the time did not advance). The returned arrays are the caller's (never reused).
         """
-        compiled = self._use_kernels()
-        if compiled:  # the array work is one compiled call below (an unloaded skin included)
-            f = _checked_forces(forces_N)
-        else:
-            y, loaded = self._transduce(forces_N)
+        if self._use_kernels():  # the array work is one compiled call (an unloaded skin included)
+            f = np.ascontiguousarray(_checked_forces(forces_N))
+            return kernels.transduce_sample(f, *self.kernel_args(t_s))
+        y, loaded = self._transduce(forces_N)
+        ah = self._ahead
+        i = self._advance(t_s)
+        if not loaded:  # y == 0: the unloaded reading
+            if not ah.idle_at <= i < ah.idle_end:
+                self._idle(ah, i)
+            return ah.idle[i].copy(), ah.idle_N[i].copy()
+        c = y + ah.rest[i]
+        np.rint(c, out=c)
+        np.clip(c, 0, 0xFFFF, out=c)
+        counts = c.astype(np.uint16)
+        c -= self.baseline
+        c /= self.nominal_sensitivity
+        return counts, c
+
+    def kernel_args(self, t_s: float) -> tuple | None:
+        """The transducer's arguments of :func:`kernels.transduce_sample` (after the forces) for a sample
+        at ``t_s`` s, the clock and the random part advanced as :meth:`sample` does (the caller runs the
+        kernel at once: it updates the play operator's state in place); None (nothing advanced) where
+        the compiled kernels are not used."""
+        if not self._use_kernels():
+            return None
+        i = self._advance(t_s)
+        perm3, blocks, maps, base, nom = self._kernel_maps()
+        return (perm3, blocks, maps, self.state.hyst, 0.5 * self.params.hysteresis_frac, self._ahead.rest, i, base,
+                nom)
+
+    def _advance(self, t_s: float) -> int:
+        """Take the sample at ``t_s`` s: the time step since the last one (to 1 ns), the next row of the
+        block drawn ahead (a new block once it is used up) with its drift and rest reading predicted
+        for that step; returns the row."""
         st = self.state
         dt = round(t_s - st.t_last, 9) if st.t_last is not None and t_s > st.t_last else 0.0
         st.t_last = t_s
@@ -503,27 +532,7 @@ class Transducer:
         self._last_dt = dt
         ah.i = i + 1
         st.drift = ah.drift[i]
-        if compiled:  # unloaded, the play operator's state is 0 and the reading is the rest reading
-            perm3, blocks, maps, base, nom = self._kernel_maps()
-            y = np.empty((N_TAXELS, 3))
-            counts, newtons = np.empty((N_TAXELS, 3), np.uint16), np.empty((N_TAXELS, 3))
-            kernels.transduce_sample(np.ascontiguousarray(f).reshape(-1), perm3, blocks, maps,
-                                     st.hyst.reshape(-1), 0.5 * self.params.hysteresis_frac, ah.rest[i].reshape(-1),
-                                     base, nom, y.reshape(-1), counts.reshape(-1),
-                                     newtons.reshape(-1))
-            st.hyst = y
-            return counts, newtons
-        if not loaded:  # y == 0: the unloaded reading
-            if not ah.idle_at <= i < ah.idle_end:
-                self._idle(ah, i)
-            return ah.idle[i].copy(), ah.idle_N[i].copy()
-        c = y + ah.rest[i]
-        np.rint(c, out=c)
-        np.clip(c, 0, 0xFFFF, out=c)
-        counts = c.astype(np.uint16)
-        c -= self.baseline
-        c /= self.nominal_sensitivity
-        return counts, c
+        return i
 
     def _use_kernels(self) -> bool:
         return kernels.enabled() if self.compiled is None else bool(self.compiled) and kernels.enabled()
