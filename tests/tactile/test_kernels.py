@@ -42,12 +42,15 @@ def _shape(cid: int, geom: int, pos, **kw) -> int:
     return body
 
 
-@pytest.mark.parametrize("kind", ["sphere", "box", "cylinder", "capsule"])
-def test_compiled_field_equals_reference_pressing_and_sliding(rigid_scene, hand, kind):
-    """Each analytic shape pressed, slid (slip and re-anchoring) and lifted on a module: the compiled
-    field and its stick-slip state equal the NumPy reference's to 1e-9 N / 1e-12 m on every sample."""
+@pytest.mark.parametrize("kind,module,link", [("sphere", MODULE, "link_1.0"), ("box", MODULE, "link_1.0"),
+                                               ("cylinder", MODULE, "link_1.0"), ("capsule", MODULE, "link_1.0"),
+                                               ("box", "52", "palm_link")])
+def test_compiled_field_equals_reference_pressing_and_sliding(rigid_scene, hand, kind, module, link):
+    """Each analytic shape pressed, slid (slip and re-anchoring) and lifted on a module (a finger's, and
+    the palm's, whose frame the kernel composes from the base pose): the compiled field and its
+    stick-slip state equal the NumPy reference's to 1e-9 N / 1e-12 m on every sample."""
     sc, cid = rigid_scene, rigid_scene.client_id
-    c, n, sx, sy = module_frame(sc, MODULE)
+    c, n, sx, sy = module_frame(sc, module)
     if kind == "sphere":
         body = make_sphere(cid, 0.005, c + n * 0.005, mass_kg=0.02, friction=0.7)
     elif kind == "box":
@@ -56,7 +59,7 @@ def test_compiled_field_equals_reference_pressing_and_sliding(rigid_scene, hand,
         body = _shape(cid, p.GEOM_CYLINDER, c + n * 0.004, radius=0.004, height=0.012)
     else:
         body = _shape(cid, p.GEOM_CAPSULE, c + n * 0.004, radius=0.004, height=0.01)
-    only_collide_with(sc, body, ["link_1.0"])
+    only_collide_with(sc, body, [link])
     slide, creep = (1.2, 0.1) if kind == "box" else (0.0, 0.0)  # the round shapes would roll away
     p.changeDynamics(body, -1, rollingFriction=0.05, spinningFriction=0.05, physicsClientId=cid)
     fast, slow = _pair(sc, hand)
@@ -97,6 +100,45 @@ def test_compiled_field_equals_reference_in_a_box_trial():
             touched += int((want[:, 2] > 0).sum() > 0)
         _assert_same_state(b.sensor.field, slow)
         assert touched > 5
+
+
+def test_kernel_rotations_and_frames_are_the_fields():
+    """The kernel's quaternion -> rotation is PyBullet's ``getMatrixFromQuaternion`` to the bit, and its
+    frame composition is the field's double-precision ``_compose``."""
+    from twin.tactile.field import _compose
+
+    rng = np.random.default_rng(5)
+    for q in rng.normal(size=(300, 4)):
+        q = q / np.linalg.norm(q) * rng.uniform(0.999, 1.001)  # engine quaternions are unit to rounding
+        assert kernels._rot9(*q) == p.getMatrixFromQuaternion(q.tolist())
+    poses = rng.normal(size=(6, 7))
+    frames = np.zeros((6, 8))
+    frames[2:5, 0] = 1.0
+    frames[2:5, 1:] = rng.normal(size=(3, 7))
+    pos, rot = kernels._frames(poses, frames, 1)
+    for r in range(1, 6):
+        want_p, want_q = poses[r, :3].tolist(), poses[r, 3:].tolist()
+        if frames[r, 0]:
+            want_p, want_q = _compose(want_p, want_q, frames[r, 1:4].tolist(), frames[r, 4:].tolist())
+        assert tuple(pos[r]) == tuple(want_p)
+        assert tuple(rot[r]) == p.getMatrixFromQuaternion(want_q)
+
+
+def test_winkler_depth_is_the_minimum_over_every_sorted_prefix():
+    """The heap solve of the Winkler depth equals the reference's: (fq + cumsum(sorted gaps)) / m,
+    minimised over every m, to the bit (ties, negative gaps, one gap, none)."""
+    rng = np.random.default_rng(8)
+    for trial in range(400):
+        n = int(rng.integers(0, 300)) if trial > 3 else trial
+        g = rng.normal(size=n) * 2e-3
+        if trial % 3 == 0:
+            g = np.round(g, 4)  # many ties
+        fq = float(rng.uniform(0.0, 6e-3))
+        csum, want = 0.0, 1e300
+        for m, gm in enumerate(np.sort(g)):
+            csum += gm
+            want = min(want, (csum + fq) * (1.0 / (m + 1)))
+        assert kernels._winkler_depth(g.copy(), n, fq) == want
 
 
 def test_compiled_transducer_gives_the_reference_counts():

@@ -334,9 +334,12 @@ class _Plan(NamedTuple):
     fidx: np.ndarray  # (K, W) flat index into the active state (B, 369)
     fidx3: np.ndarray  # (K, 3, W) flat index into the anchor state (B, 3, 369)
     compiled: bool  # every loaded body is one analytic shape: the compiled kernel handles the sample
-    kgeom: np.ndarray  # (K,) int64 shape kind of each segment's body (compiled kernel)
-    kdims: np.ndarray  # (K, 3) its collision dimensions
-    seg_row: np.ndarray  # (K,) int64 stick-state row of each segment
+    # the compiled kernel's views (kernels.rigid_field): per segment (K, 5) int64 its body's shape kind,
+    # its stick-state row, the pose rows (see _gather) of its body and of its link, its taxel count
+    seg: np.ndarray
+    frames: np.ndarray  # (R, 8) the static frame each pose row is composed with (column 0: 1 if any)
+    kdims: np.ndarray  # (K, 3) the collision dimensions of each segment's body
+    kern_t: np.ndarray  # (K, W, W) kern transposed ([k, from, to])
     row_arr: np.ndarray  # (B',) int64 the rows of the loaded bodies
 
 
@@ -439,6 +442,10 @@ class ContactField:
             self._slot_data.append((idx, blk, self.spread[int(self.links[s])] * self.params.skin_stiffness_N_per_m,
                                     self.taxel_friction[idx]))
         self._plans: dict[tuple, dict[tuple[int, ...], _Plan]] = {}  # rigid bodies -> segment keys -> plan
+        prm = self.params  # the compiled kernel's parameters (kernels.rigid_field)
+        self._kprm = np.array([prm.contact_range_m, prm.min_normal_N, prm.shear_stiffness_N_per_m,
+                               prm.skin_stiffness_N_per_m, prm.engine_shear,
+                               prm.engine_shear and prm.springs_redistribute], float)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -586,6 +593,12 @@ class ContactField:
         idle hand costs one ``getContactPoints``), and taxel poses are computed only for the links
         that carry load. Soft bodies need all 368 taxel poses.
         """
+        rigid, soft, got = self._rigid_load(bodies)
+        return self._field(rigid, soft, got)
+
+    def _rigid_load(self, bodies: list[BodyRef]) -> tuple[list[BodyRef], list[BodyRef], tuple | None]:
+        """The rigid and soft bodies of ``bodies`` and :meth:`_gather` of the rigid ones' contacts (None
+        without rigid load)."""
         key = tuple(bodies)
         split = self._split
         if split is None or split[0] != key:  # the bodies changed: split them again
@@ -593,14 +606,20 @@ class ContactField:
             split = self._split = (key, rigid, [b for b in bodies if b.is_soft], self._plans_for(rigid),
                                    {b.body_id: j for j, b in enumerate(rigid)})
         _, rigid, soft, plans, where = split
-        got = self._gather(self._query_contacts(rigid), rigid, plans, where) if rigid else None
+        return rigid, soft, self._gather(self._query_contacts(rigid), rigid, plans, where) if rigid else None
+
+    def _field(self, rigid: list[BodyRef], soft: list[BodyRef], got: tuple | None) -> np.ndarray:
+        """:meth:`compute` from :meth:`_rigid_load`'s results: (368, 3) N."""
         if got is None:
             self._release(rigid)
             out = np.zeros((self.n, 3))
         elif got[0].compiled and self.compiled:
-            out = self._rigid_compiled(rigid, got[0], got[1])
+            plan = got[0]
+            out = kernels.rigid_field(*self._kernel_args(rigid, plan, got[1]))
+            self._r_engaged.update(plan.rows)
         else:
-            out = self._rigid_pack(rigid, self._rigid_arrays(rigid, *got))
+            out = self._rigid_pack(rigid, self._rigid_arrays(rigid, got[0], *self._segment_rows(got[0], got[1]),
+                                                             got[2]))
         if soft:
             P, Fr = self.taxel_world()
             for b in soft:
@@ -626,18 +645,21 @@ class ContactField:
         """The loaded segments of this sample and their normal loads (the NumPy reference path); None
         if no sensored link carries load. Arguments as :meth:`_gather`."""
         got = self._gather(cps, rigid, plans, where)
-        return None if got is None else self._rigid_arrays(rigid, *got)
+        return None if got is None else self._rigid_arrays(rigid, got[0], *self._segment_rows(got[0], got[1]),
+                                                           got[2])
 
     def _gather(self, cps, rigid: list[BodyRef], plans: dict | None = None, where: dict[int, int] | None = None
-                ) -> tuple[_Plan, np.ndarray, dict[int, list], dict] | None:
-        """The plan of this sample's loaded segments, their rows ``a`` (K, 35) (see :class:`_RigidSample`),
-        the contact points per segment key and the field frames per body; None if no sensored link
-        carries load.
+                ) -> tuple[_Plan, list, dict[int, list]] | None:
+        """The plan of this sample's loaded segments, their pose rows and the contact points per segment
+        key; None if no sensored link carries load.
 
-        The contact points (a few per sample) are summed per (body, link) segment in plain Python, and
-        each segment's rotation and offset are gathered in plain floats (cheaper than array calls at
-        this size), then converted to one array. ``plans``: :meth:`_plans_for` of ``rigid``, ``where``:
-        body id -> position in ``rigid`` (both made if None).
+        The pose rows (R lists of 7 floats) are the K segments' summed contacts (total engine force on
+        the hand F (3) N, normal force Fn N, summed contact normal on the object (3)), then the raw
+        engine poses (position m, quaternion xyzw) of the loaded bodies' shape links (``plan.bodies``
+        order), of the loaded hand links (``plan.child_links``) and, if it is loaded, of the palm
+        (:meth:`_palm_pose`): one engine query per body and one for the hand links. The contact points (a few per sample)
+        are summed per (body, link) segment in plain Python. ``plans``: :meth:`_plans_for` of
+        ``rigid``, ``where``: body id -> position in ``rigid`` (both made if None).
         """
         if not cps:
             return None
@@ -673,31 +695,44 @@ class ContactField:
             return None
         plan = (self._plans_for(rigid) if plans is None else plans).get(keys) or self._plan(keys, rigid)
         cid = self.cid
-        inv = {}  # body position -> field frame origin (3,) m and field <- world rotation, row-major (9,)
+        rows = [acc[key] for key in keys]
         for j in plan.bodies:
-            g = plan.geoms[j]
-            if g.link < 0:
+            link = plan.geoms[j].link
+            if link < 0:
                 pos, orn = p.getBasePositionAndOrientation(rigid[j].body_id, physicsClientId=cid)
             else:
-                pos, orn = p.getLinkState(rigid[j].body_id, g.link, computeForwardKinematics=1, physicsClientId=cid)[:2]
+                pos, orn = p.getLinkState(rigid[j].body_id, link, computeForwardKinematics=1, physicsClientId=cid)[:2]
+            rows.append(pos + orn)
+        if plan.child_links:
+            rows += [st[4] + st[5] for st in p.getLinkStates(self.hand, plan.child_links, computeForwardKinematics=1,
+                                                             physicsClientId=cid)]
+        if plan.has_palm:
+            pos, orn = self._palm_pose()
+            rows.append(pos + orn)
+        return plan, rows, points
+
+    def _segment_rows(self, plan: _Plan, rows: list) -> tuple[np.ndarray, dict]:
+        """The NumPy reference's per-segment rows ``a`` (K, 35) (see :class:`_RigidSample`) and the field
+        frames per body position (origin (3,) m, field <- world rotation row-major (9,)) from the pose
+        rows of :meth:`_gather`, in plain floats (cheaper than array calls at this size)."""
+        K, nb = len(plan.keys), len(plan.bodies)
+        inv = {}  # body position -> field frame origin (3,) m and field <- world rotation, row-major (9,)
+        for r, j in enumerate(plan.bodies):
+            pos, orn = rows[K + r][:3], rows[K + r][3:]
+            g = plan.geoms[j]
             if g.frame is not None:
                 pos, orn = _compose(pos, orn, *g.frame)
-            r = _rot_tuple(orn)
-            inv[j] = (pos, (r[0], r[3], r[6], r[1], r[4], r[7], r[2], r[5], r[8]))
-        lp = {}
-        if plan.child_links:
-            for l, st in zip(plan.child_links, p.getLinkStates(self.hand, plan.child_links, computeForwardKinematics=1,
-                                                               physicsClientId=cid)):
-                lp[l] = (st[4], st[5])
-        if plan.has_palm:
-            lp[-1] = self._palm_pose()
+            r9 = _rot_tuple(orn)
+            inv[j] = (pos, (r9[0], r9[3], r9[6], r9[1], r9[4], r9[7], r9[2], r9[5], r9[8]))
+        links = plan.child_links + ([-1] if plan.has_palm else [])  # the palm's pose is its frame's
+        lp = {l: (rows[K + nb + r][:3], rows[K + nb + r][3:]) for r, l in enumerate(links)}
         ks, kt = self.params.skin_stiffness_N_per_m, self.params.shear_stiffness_N_per_m
-        rows = []
-        for key, j, l in zip(keys, plan.seg_body, plan.seg_links):
+        a = []
+        for k, (j, l) in enumerate(zip(plan.seg_body, plan.seg_links)):
             bp, ir = inv[j]
             (px, py, pz), lo = lp[l]
             r = _rot_tuple(lo)
-            fx, fy, fz, fn, nx, ny, nz = acc[key]
+            fx, fy, fz, fn, nx, ny, nz = rows[k]
             c = -1.0 / max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)  # n_c: from the hand into the object
             c2 = 1.0 / (fn * kt)  # F / (Fn ks): times the ks-scaled shear axes gives F . s / Fn
             fx, fy, fz = fx * c2, fy * c2, fz * c2
@@ -705,12 +740,12 @@ class ContactField:
             # world B = [link rotation | link origin - field origin | n_c | F / (Fn ks)] (3, 6), then
             # (5, 3) [field <- world rotation; n_c; F / (Fn ks)] (rows 3, 4: B's rotation columns give them
             # in the link frame), Fn, Fn / k
-            rows.append((r[0], r[1], r[2], px - bp[0], nx, fx, r[3], r[4], r[5], py - bp[1], ny, fy,
-                         r[6], r[7], r[8], pz - bp[2], nz, fz, *ir, nx, ny, nz, fx, fy, fz, fn, fn / ks))
-        return plan, np.array(rows), points, inv
+            a.append((r[0], r[1], r[2], px - bp[0], nx, fx, r[3], r[4], r[5], py - bp[1], ny, fy,
+                      r[6], r[7], r[8], pz - bp[2], nz, fz, *ir, nx, ny, nz, fx, fy, fz, fn, fn / ks))
+        return np.array(a), inv
 
-    def _rigid_arrays(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray, points: dict[int, list],
-                      inv: dict) -> _RigidSample:
+    def _rigid_arrays(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray, inv: dict,
+                      points: dict[int, list]) -> _RigidSample:
         """NumPy reference: two matmuls give every loaded taxel in its body's field frame, then the loads."""
         K = len(plan.keys)
         M = np.matmul(a[:, 18:33].reshape(K, 5, 3), a[:, :18].reshape(K, 3, 6))  # (K, 5, 6)
@@ -721,20 +756,13 @@ class ContactField:
         X = np.matmul(M[:, :, :4], plan.local4)
         return _RigidSample(plan, a, vb, X, self._loads(rigid, plan, a, vb, X, points, inv))
 
-    def _rigid_compiled(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray) -> np.ndarray:
-        """:meth:`_rigid_pack` of :meth:`_rigid_arrays` in one compiled call (:func:`kernels.rigid_field`):
-        (368, 3) N; the stick-slip state is updated in place."""
+    def _kernel_args(self, rigid: list[BodyRef], plan: _Plan, rows: list) -> tuple:
+        """The arguments of :func:`kernels.rigid_field` for the pose rows of :meth:`_gather` (releases the
+        springs of the rigid bodies without load)."""
         if len(rigid) > len(plan.bodies):
             self._release([b for j, b in enumerate(rigid) if j not in plan.geoms])
-        prm = self.params
-        out = np.zeros((self.n + _ROW_PAD, 3))
-        kernels.rigid_field(a, plan.local4, plan.kgeom, plan.kdims, plan.kern, plan.mu, plan.gidx, plan.cell,
-                            self._cell_off, plan.seg_row,
-                            plan.row_arr, self._r_act, self._r_anc, prm.contact_range_m, prm.min_normal_N,
-                            prm.shear_stiffness_N_per_m, prm.engine_shear, prm.engine_shear and prm.springs_redistribute,
-                            out, np.empty(plan.valid.shape))
-        self._r_engaged.update(plan.rows)
-        return out[:self.n]
+        return (np.array(rows), plan.frames, plan.seg, plan.gidx, plan.kdims, plan.local4, plan.kern_t, plan.mu,
+                plan.cell, self._cell_off, plan.row_arr, self._kprm, self._r_act, self._r_anc)
 
     def _plans_for(self, rigid: list[BodyRef]) -> dict[tuple[int, ...], _Plan]:
         """The cache of :class:`_Plan` per segment keys for this list of rigid bodies."""
@@ -788,14 +816,24 @@ class ContactField:
                 runs.append([bstart, bend, -1, j])
             bstart = bend
         compiled = all(geoms[j].analytic and len(geoms[j].shapes) == 1 for j in bodies)
-        kgeom = np.array([geoms[j].shapes[0].geom if compiled else -1 for j in seg_body], np.int64)
         kdims = np.zeros((K, 3))
         if compiled:
             for k, j in enumerate(seg_body):
                 d = np.asarray(geoms[j].shapes[0].dims, float).ravel()[:3]
                 kdims[k, :len(d)] = d
+        # the pose rows of _gather: K contact sums, the bodies, the hand links, the palm
+        child_links = sorted({l for l in seg_links if l >= 0})
+        has_palm = -1 in seg_links
+        nb = len(bodies)
+        frames = np.zeros((K + nb + len(child_links) + has_palm, 8))
+        for r, j in enumerate(bodies):
+            if geoms[j].frame is not None:
+                frames[K + r] = (1.0, *geoms[j].frame[0], *geoms[j].frame[1])
+        link_row = {l: K + nb + r for r, l in enumerate(child_links + [-1])}
+        seg = np.array([(geoms[j].shapes[0].geom if compiled else -1, rowmap[j], K + bodies.index(j), link_row[l],
+                         len(self._slot_idx[s])) for s, j, l in zip(seg_slot, seg_body, seg_links)], np.int64)
         plan = _Plan(keys=keys, seg_links=seg_links, seg_body=tuple(seg_body),
-                     child_links=sorted({l for l in seg_links if l >= 0}), has_palm=-1 in seg_links,
+                     child_links=child_links, has_palm=has_palm,
                      bodies=bodies, geoms=geoms, W=W, local4=np.ascontiguousarray(local.reshape(K, 4, 4 * W)),
                      valid=valid, gidx=gidx, distinct=len(set(seg_slot)) == len(seg_slot),
                      gz=3 * gidx + 2, gxy=3 * gidx[:, None, :] + np.arange(2)[None, :, None], kern=kern, mu=mu,
@@ -804,7 +842,8 @@ class ContactField:
                          for k0, k1, gk, dims in runs),
                      rows=tuple(rowmap[j] for j in bodies), fidx=seg_row[:, None] * n1 + gidx,
                      fidx3=(3 * seg_row[:, None, None] + np.arange(3)[None, :, None]) * n1 + gidx[:, None, :],
-                     compiled=compiled, kgeom=kgeom, kdims=kdims, seg_row=seg_row,
+                     compiled=compiled, seg=seg, frames=frames, kdims=kdims,
+                     kern_t=np.ascontiguousarray(kern.transpose(0, 2, 1)),
                      row_arr=np.array([rowmap[j] for j in bodies], np.int64))
         plans = self._plans_for(rigid)
         if len(plans) >= _PLAN_CACHE_MAX:

@@ -1,13 +1,14 @@
 """Compiled hot paths of the tactile emulation (numba), one call per sensor sample.
 
-Two kernels replace the per-sample array work of the NumPy reference code, which stays in
+The kernels replace the per-sample array work of the NumPy reference code, which stays in
 :mod:`twin.tactile.field` and :mod:`twin.tactile.transducer` as the reference the tests compare
 against:
 
-* :func:`rigid_field` - every loaded (rigid body, sensored link) segment of one sample: taxel
-  poses in the body's field frame, the facing test and the signed distance to the body's
-  analytic shape, the Winkler solve and the skin spread, the stick-slip update of the springs
-  (state arrays updated in place) and the scatter into the ``(369, 3)`` output.
+* :func:`rigid_field` - every loaded (rigid body, sensored link) segment of one sample, from the
+  engine's summed contacts and the raw link and body poses: the field frames (poses composed and
+  converted as PyBullet does), taxel poses in the body's field frame, the facing test and the
+  signed distance to the body's analytic shape, the Winkler solve and the skin spread, the
+  stick-slip update of the springs (state arrays updated in place) and the ``(368, 3)`` field.
 * :func:`transduce_sample` - the per-module linear maps (spread, Poisson shear, coupling,
   sensitivity) on the modules that carry load, the hysteresis play operator, the rest reading,
   rounding and the reading in newtons.
@@ -54,142 +55,260 @@ def _jit(fn):
 
 
 @_jit
-def _sdf(geom: int, d: np.ndarray, x: float, y: float, z: float) -> float:
+def _sdf(geom: int, d0: float, d1: float, d2: float, x: float, y: float, z: float) -> float:
     """Signed distance (m, < 0 inside) of a point in the shape frame to one analytic primitive
-    (``d``: PyBullet's collision dimensions, see :func:`twin.tactile.field.sdf_geom`)."""
+    (``d0..d2``: PyBullet's collision dimensions, see :func:`twin.tactile.field.sdf_geom`)."""
     if geom == GEOM_BOX:
-        qx = abs(x) - 0.5 * d[0]
-        qy = abs(y) - 0.5 * d[1]
-        qz = abs(z) - 0.5 * d[2]
+        qx = abs(x) - 0.5 * d0
+        qy = abs(y) - 0.5 * d1
+        qz = abs(z) - 0.5 * d2
         inside = min(max(max(qx, qy), qz), 0.0)
         qx = max(qx, 0.0)
         qy = max(qy, 0.0)
         qz = max(qz, 0.0)
         return np.sqrt(qx * qx + qy * qy + qz * qz) + inside
     if geom == GEOM_SPHERE:
-        return np.sqrt(x * x + y * y + z * z) - d[0]
+        return np.sqrt(x * x + y * y + z * z) - d0
     if geom == GEOM_CYLINDER:
-        rad = np.sqrt(x * x + y * y) - d[1]
-        h = abs(z) - 0.5 * d[0]
+        rad = np.sqrt(x * x + y * y) - d1
+        h = abs(z) - 0.5 * d0
         a = max(rad, 0.0)
         b = max(h, 0.0)
         return np.sqrt(a * a + b * b) + min(max(rad, h), 0.0)
     if geom == GEOM_CAPSULE:
-        half = 0.5 * d[0]
+        half = 0.5 * d0
         dz = z - min(max(z, -half), half)
-        return np.sqrt(x * x + y * y + dz * dz) - d[1]
+        return np.sqrt(x * x + y * y + dz * dz) - d1
     # plane: dims[0:3] is its normal
-    nn = max(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 1e-12)
-    return (x * d[0] + y * d[1] + z * d[2]) / nn
+    nn = max(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
+    return (x * d0 + y * d1 + z * d2) / nn
 
 
 @_jit
-def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.ndarray, kern: np.ndarray,
-                mu: np.ndarray, gidx: np.ndarray, cell: np.ndarray, cell_off: np.ndarray, seg_row: np.ndarray,
-                body_rows: np.ndarray,
-                act: np.ndarray, anc: np.ndarray, contact_range_m: float, min_normal_N: float,
-                shear_k_N_per_m: float, engine_shear: bool, redistribute: bool, out: np.ndarray,
-                fnk: np.ndarray) -> None:
-    """One sample of the rigid contact field (see :meth:`twin.tactile.field.ContactField._loads` and
-    ``_rigid_pack`` for the model; this is the same computation, segment by segment).
+def _rot9(x: float, y: float, z: float, w: float) -> tuple:
+    """Row-major 3x3 rotation (9,) of the quaternion (x, y, z, w), as PyBullet's
+    ``getMatrixFromQuaternion`` computes it (Bullet's ``setRotation``: the same operations, so the
+    same doubles)."""
+    s = 2.0 / (x * x + y * y + z * z + w * w)
+    xs, ys, zs = x * s, y * s, z * s
+    wx, wy, wz = w * xs, w * ys, w * zs
+    xx, xy, xz = x * xs, x * ys, x * zs
+    yy, yz, zz = y * ys, y * zs, z * zs
+    return (1.0 - (yy + zz), xy - wz, xz + wy, xy + wz, 1.0 - (xx + zz), yz - wx, xz - wy, yz + wx, 1.0 - (xx + yy))
 
-    ``a`` (K, 35) the per-segment rows of ``_RigidSample.a``; ``local4`` (K, 4, 4 W), ``kern``
-    (K, W, W) N/m, ``mu`` (K, W), ``gidx`` (K, W) (368 on padding), ``cell`` (K, W) m the cell widths
-    and ``cell_off`` (Q, 2) the cell points (in cell widths along sx, sy) from the plan; ``geom`` (K,) and
-    ``dims`` (K, 3) the analytic shape of each segment's body in its field frame; ``seg_row`` (K,)
-    the stick-state row of each segment, ``body_rows`` the rows of the loaded bodies; ``act``
-    (B, 369) bool and ``anc`` (B, 3, 369) m the stick-slip state (updated in place); ``redistribute``:
-    the reading's net per segment is set to the engine's force (``FieldParams.springs_redistribute``,
-    see ``ContactField._redistribute``; the state is not affected). Writes the
-    loads into ``out`` (369, 3) N (added: x, y shear, z normal; row 368 is scratch) and the spread
-    normal loads into ``fnk`` (K, W) N.
-    """
-    K = a.shape[0]
-    W = kern.shape[1]
-    inf = np.inf
-    X = np.empty((5, 4 * W))
-    M = np.empty((5, 4))
+
+@_jit
+def _frames(poses: np.ndarray, frames: np.ndarray, K: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (R, 3) m and row-major rotations (R, 9) of the pose rows ``K..R-1`` of ``poses`` (R, 7)
+    (position m, quaternion xyzw), each composed with its static frame where ``frames`` (R, 8) has a
+    1 in column 0 (columns 1-7: position, quaternion): the operations of
+    :func:`twin.tactile.field._compose` in the same order (rows below K are left unset)."""
+    R = poses.shape[0]
+    pos = np.empty((R, 3))
+    rot = np.empty((R, 9))
+    for r in range(K, R):
+        px, py, pz = poses[r, 0], poses[r, 1], poses[r, 2]
+        qx, qy, qz, qw = poses[r, 3], poses[r, 4], poses[r, 5], poses[r, 6]
+        if frames[r, 0] != 0.0:
+            m = _rot9(qx, qy, qz, qw)
+            x, y, z = frames[r, 1], frames[r, 2], frames[r, 3]
+            px, py, pz = (px + m[0] * x + m[1] * y + m[2] * z, py + m[3] * x + m[4] * y + m[5] * z,
+                          pz + m[6] * x + m[7] * y + m[8] * z)
+            bx, by, bz, bw = frames[r, 4], frames[r, 5], frames[r, 6], frames[r, 7]
+            qx, qy, qz, qw = (qw * bx + bw * qx + qy * bz - qz * by, qw * by + bw * qy + qz * bx - qx * bz,
+                              qw * bz + bw * qz + qx * by - qy * bx, qw * bw - qx * bx - qy * by - qz * bz)
+        pos[r, 0], pos[r, 1], pos[r, 2] = px, py, pz
+        m = _rot9(qx, qy, qz, qw)
+        for i in range(9):
+            rot[r, i] = m[i]
+    return pos, rot
+
+
+@_jit
+def _winkler_depth(buf: np.ndarray, nf: int, fq: float) -> float:
+    """The Winkler depth d0 = min over m of (fq + the sum of the m smallest of ``buf[:nf]``) / m, the
+    sums taken in ascending order (NumPy's ``cumsum`` of the sorted gaps); 1e300 if ``nf`` is 0.
+
+    The m smallest are popped from a binary heap (``buf`` is reordered) until the next gap exceeds
+    the best depth: from there on every candidate only grows (by far more than its rounding), so
+    the minimum is the one over all m without sorting all gaps."""
+    for root in range(nf // 2 - 1, -1, -1):  # heapify
+        _sift(buf, root, nf)
+    csum = 0.0
+    d0 = 1e300
+    n = nf
+    m = 0
+    while n > 0:
+        g = buf[0]
+        if m > 0 and g > d0 + 1e-9 * (1.0 + abs(d0)):
+            break
+        n -= 1
+        buf[0] = buf[n]
+        _sift(buf, 0, n)
+        csum += g
+        v = (csum + fq) * (1.0 / (m + 1))
+        if v < d0:
+            d0 = v
+        m += 1
+    return d0
+
+
+@_jit
+def _sift(h: np.ndarray, i: int, n: int) -> None:
+    """Sift ``h[i]`` down the binary min-heap ``h[:n]``."""
+    v = h[i]
+    while True:
+        c = 2 * i + 1
+        if c >= n:
+            break
+        if c + 1 < n and h[c + 1] < h[c]:
+            c += 1
+        if h[c] >= v:
+            break
+        h[i] = h[c]
+        i = c
+    h[i] = v
+
+
+@_jit
+def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndarray, dims: np.ndarray,
+           local4: np.ndarray, kern_t: np.ndarray, mu: np.ndarray, cell: np.ndarray, cell_off: np.ndarray,
+           body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray) -> np.ndarray:
+    """The rigid contact field of one sample, (368, 3) N (see :func:`rigid_field`)."""
+    K = seg.shape[0]
+    W = kern_t.shape[1]
     Q = cell_off.shape[0]
+    n_taxels = act.shape[1] - 1
+    contact_range_m, min_normal_N, ks = prm[0], prm[1], prm[2]
+    kt, skin_k = prm[2], prm[3]
+    engine_shear, redistribute = prm[4] != 0.0, prm[5] != 0.0
+    out = np.zeros((n_taxels, 3))
+    inf = np.inf
+    fpos, frot = _frames(poses, frames, K)
+    M = np.empty((5, 4))
+    B = np.empty((3, 4))
+    C = np.empty((5, 3))
+    X = np.empty((10, W))  # per taxel: position (3), ks sx (3), ks sy (3) in the field frame; facing cosine
+    E = np.empty((2, W))  # F / (Fn ks) . (ks sx, ks sy) in the link frame
     gs = np.empty(W * Q)
-    srt = np.empty(W * Q)
+    buf = np.empty(W * Q)
     depth = np.empty(W)
-    inv_ks = 1.0 / shear_k_N_per_m
+    loaded = np.empty(W, np.int64)
+    fnk = np.empty(W)
     U = np.empty((3, W))
+    inv_ks = 1.0 / ks
+    inv_k2 = 1.0 / (ks * ks)
+    r_off = 0.0  # the farthest cell point from the centre, in cell widths
+    for q in range(Q):
+        r_off = max(r_off, np.sqrt(cell_off[q, 0] * cell_off[q, 0] + cell_off[q, 1] * cell_off[q, 1]))
     prev = np.empty((K, W), np.bool_)  # spring engaged before this sample
     for k in range(K):
-        for w in range(W):
-            prev[k, w] = act[seg_row[k], gidx[k, w]]
+        for w in range(seg[k, 4]):
+            prev[k, w] = act[seg[k, 1], gidx[k, w]]
     for r in body_rows:  # engaged exactly where in contact now
         act[r, :] = False
     for k in range(K):
-        ak = a[k]
-        # M (5, 4) = [field <- world rotation; n_c; F / (Fn ks)] (5, 3) @ [link rotation | offset] (3, 4)
+        nw, row, geom = seg[k, 4], seg[k, 1], seg[k, 0]
+        jb, jl = seg[k, 2], seg[k, 3]
+        # the segment's summed contact: total force F, normal force Fn, contact normal n_c (hand -> object)
+        fx, fy, fz, fn = poses[k, 0], poses[k, 1], poses[k, 2], poses[k, 3]
+        nx, ny, nz = poses[k, 4], poses[k, 5], poses[k, 6]
+        c = -1.0 / max(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
+        c2 = 1.0 / (fn * kt)
+        fx, fy, fz = fx * c2, fy * c2, fz * c2
+        nx, ny, nz = nx * c, ny * c, nz * c
+        # M (5, 4) = C [field <- world rotation; n_c; F / (Fn ks)] (5, 3) @ B [link rotation | link origin -
+        # field origin] (3, 4)
+        for m in range(3):
+            B[m, 0], B[m, 1], B[m, 2] = frot[jl, 3 * m], frot[jl, 3 * m + 1], frot[jl, 3 * m + 2]
+            B[m, 3] = fpos[jl, m] - fpos[jb, m]
+            C[0, m], C[1, m], C[2, m] = frot[jb, 3 * m], frot[jb, 3 * m + 1], frot[jb, 3 * m + 2]
+        C[3, 0], C[3, 1], C[3, 2] = nx, ny, nz
+        C[4, 0], C[4, 1], C[4, 2] = fx, fy, fz
         for i in range(5):
             for j in range(4):
                 s = 0.0
                 for m in range(3):
-                    s += ak[18 + 3 * i + m] * ak[6 * m + j]
+                    s += C[i, m] * B[m, j]
                 M[i, j] = s
-        for i in range(5):
-            for c in range(4 * W):
-                X[i, c] = M[i, 0] * local4[k, 0, c] + M[i, 1] * local4[k, 1, c] + M[i, 2] * local4[k, 2, c] \
-                    + M[i, 3] * local4[k, 3, c]
-        # gaps of the facing taxels, limited to contact_range_m beyond the closest one
+        # the taxels in the field frame: positions, shear axes (rows 0-2 of M on the local columns), the
+        # facing cosine (row 3 on the normals), the engine friction along the shear axes (row 4)
+        for w in range(nw):
+            for h in range(3):
+                col = h * W + w
+                for i in range(3):
+                    X[3 * h + i, w] = M[i, 0] * local4[k, 0, col] + M[i, 1] * local4[k, 1, col] \
+                        + M[i, 2] * local4[k, 2, col] + M[i, 3] * local4[k, 3, col]
+                if h > 0:
+                    E[h - 1, w] = M[4, 0] * local4[k, 0, col] + M[4, 1] * local4[k, 1, col] \
+                        + M[4, 2] * local4[k, 2, col] + M[4, 3] * local4[k, 3, col]
+            col = 3 * W + w
+            X[9, w] = M[3, 0] * local4[k, 0, col] + M[3, 1] * local4[k, 1, col] + M[3, 2] * local4[k, 2, col] \
+                + M[3, 3] * local4[k, 3, col]
+        # gaps of the facing taxels' cell points, limited to contact_range_m beyond the closest one
+        dk0, dk1, dk2 = dims[k, 0], dims[k, 1], dims[k, 2]
+        if Q > 1:  # skip the taxels none of whose cell points can come within that limit: a cell point
+            # lies within cell x r_off of the centre, and the distance is 1-Lipschitz (1 nm for rounding)
+            cut = inf
+            for w in range(nw):
+                gc = inf
+                if X[9, w] > FACING_COS:
+                    gc = _sdf(geom, dk0, dk1, dk2, X[0, w], X[1, w], X[2, w])
+                    cut = min(cut, gc + cell[k, w] * r_off)
+                depth[w] = gc  # (scratch: the centre's gap)
+            cut += contact_range_m + 1e-9 * (1.0 + abs(cut))
         gmin = inf
-        for w in range(W):
-            facing = X[3, 3 * W + w] > FACING_COS
-            c0, c1 = W + w, 2 * W + w
+        for w in range(nw):
+            facing = X[9, w] > FACING_COS and (Q == 1 or depth[w] - cell[k, w] * r_off <= cut)
             for q in range(Q):
                 if not facing:
                     g = inf
                 elif Q == 1:
-                    g = _sdf(geom[k], dims[k], X[0, w], X[1, w], X[2, w])
+                    g = _sdf(geom, dk0, dk1, dk2, X[0, w], X[1, w], X[2, w])
                 else:  # the cell point P + c (ox sx + oy sy)
                     cx, cy = cell[k, w] * cell_off[q, 0], cell[k, w] * cell_off[q, 1]
-                    g = _sdf(geom[k], dims[k], X[0, w] + X[0, c0] * inv_ks * cx + X[0, c1] * inv_ks * cy,
-                             X[1, w] + X[1, c0] * inv_ks * cx + X[1, c1] * inv_ks * cy,
-                             X[2, w] + X[2, c0] * inv_ks * cx + X[2, c1] * inv_ks * cy)
+                    g = _sdf(geom, dk0, dk1, dk2, X[0, w] + X[3, w] * inv_ks * cx + X[6, w] * inv_ks * cy,
+                             X[1, w] + X[4, w] * inv_ks * cx + X[7, w] * inv_ks * cy,
+                             X[2, w] + X[5, w] * inv_ks * cx + X[8, w] * inv_ks * cy)
                 gs[w * Q + q] = g
                 if g < gmin:
                     gmin = g
         lim = gmin + contact_range_m
         nf = 0  # the finite gaps (the others never bound d0)
-        for i in range(W * Q):
+        for i in range(nw * Q):
             if gs[i] > lim:
                 gs[i] = inf
             else:
-                srt[nf] = gs[i]
+                buf[nf] = gs[i]
                 nf += 1
-        srt[:nf].sort()
         # Winkler: d0 = min over m of (Fn / k + sum of the m smallest gaps) / m (k / Q per cell point)
-        csum = 0.0
-        d0 = 1e300
-        fq = ak[34] * Q
-        for m in range(nf):
-            csum += srt[m]
-            v = (csum + fq) * (1.0 / (m + 1))
-            if v < d0:
-                d0 = v
-        for w in range(W):
+        d0 = _winkler_depth(buf, nf, fn / skin_k * Q)
+        nl = 0
+        for w in range(nw):
             if Q == 1:
-                depth[w] = max(d0 - gs[w], 0.0)
+                dp = max(d0 - gs[w], 0.0)
             else:
-                s = 0.0
+                dp = 0.0
                 for q in range(Q):
-                    s += max(d0 - gs[w * Q + q], 0.0)
-                depth[w] = s / Q
-        for w in range(W):
-            s = 0.0
-            for v in range(W):
-                s += kern[k, w, v] * depth[v]
-            fnk[k, w] = s
+                    dp += max(d0 - gs[w * Q + q], 0.0)
+                dp = dp / Q
+            depth[w] = dp
+            fnk[w] = 0.0
+            if dp != 0.0:
+                loaded[nl] = w
+                nl += 1
+        # the skin spread (kernel x stiffness) of the loaded taxels' depths, summed in ascending order
+        for t in range(nl):
+            v = loaded[t]
+            dv = depth[v]
+            for w in range(nw):
+                fnk[w] += kern_t[k, v, w] * dv
         # stick-slip shear along (sx, sy)
-        row = seg_row[k]
-        fx = fy = fz = 0.0  # (redistribute) the segment's shear minus the engine's force, field frame x ks
+        sx = sy = sz = 0.0  # (redistribute) the segment's shear minus the engine's force, field frame x ks
         tot = 0.0
-        for w in range(W):
+        for w in range(nw):
             t = gidx[k, w]
-            f = fnk[k, w]
+            f = fnk[w]
             touch = f > min_normal_N
             fn_t = f if touch else 0.0
             px, py, pz = X[0, w], X[1, w], X[2, w]
@@ -198,13 +317,12 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
             else:
                 ax, ay, az = px, py, pz
             dx, dy, dz = ax - px, ay - py, az - pz
-            c0, c1 = W + w, 2 * W + w
-            u0 = dx * X[0, c0] + dy * X[1, c0] + dz * X[2, c0]
-            u1 = dx * X[0, c1] + dy * X[1, c1] + dz * X[2, c1]
+            u0 = dx * X[3, w] + dy * X[4, w] + dz * X[5, w]
+            u1 = dx * X[6, w] + dy * X[7, w] + dz * X[8, w]
             e0 = e1 = 0.0
             if engine_shear:
-                e0 = X[4, c0] * fn_t
-                e1 = X[4, c1] * fn_t
+                e0 = E[0, w] * fn_t
+                e1 = E[1, w] * fn_t
                 u0 += e0
                 u1 += e1
             mag = np.sqrt(u0 * u0 + u1 * u1)
@@ -214,10 +332,9 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
                 u0 *= sc
                 u1 *= sc
                 s0, s1 = u0 - e0, u1 - e1
-                inv = 1.0 / (shear_k_N_per_m * shear_k_N_per_m)
-                ax = (X[0, c0] * s0 + X[0, c1] * s1) * inv + px
-                ay = (X[1, c0] * s0 + X[1, c1] * s1) * inv + py
-                az = (X[2, c0] * s0 + X[2, c1] * s1) * inv + pz
+                ax = (X[3, w] * s0 + X[6, w] * s1) * inv_k2 + px
+                ay = (X[4, w] * s0 + X[7, w] * s1) * inv_k2 + py
+                az = (X[5, w] * s0 + X[8, w] * s1) * inv_k2 + pz
             act[row, t] = touch
             anc[row, 0, t] = ax
             anc[row, 1, t] = ay
@@ -225,21 +342,19 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
             U[0, w], U[1, w], U[2, w] = u0, u1, cone
             if redistribute:
                 v0, v1 = u0 - e0, u1 - e1
-                fx += X[0, c0] * v0 + X[0, c1] * v1
-                fy += X[1, c0] * v0 + X[1, c1] * v1
-                fz += X[2, c0] * v0 + X[2, c1] * v1
+                sx += X[3, w] * v0 + X[6, w] * v1
+                sy += X[4, w] * v0 + X[7, w] * v1
+                sz += X[5, w] * v0 + X[8, w] * v1
                 tot += fn_t
-        inv_k2 = 1.0 / (shear_k_N_per_m * shear_k_N_per_m)
-        for w in range(W):
+        for w in range(nw):
             t = gidx[k, w]
             u0, u1 = U[0, w], U[1, w]
             if redistribute:  # net = the engine's force; each taxel held in its cone
-                f = fnk[k, w]
+                f = fnk[w]
                 fn_t = f if f > min_normal_N else 0.0
                 wgt = (fn_t / tot if tot > 0 else 0.0) * inv_k2
-                c0, c1 = W + w, 2 * W + w
-                u0 = u0 - (fx * X[0, c0] + fy * X[1, c0] + fz * X[2, c0]) * wgt
-                u1 = u1 - (fx * X[0, c1] + fy * X[1, c1] + fz * X[2, c1]) * wgt
+                u0 = u0 - (sx * X[3, w] + sy * X[4, w] + sz * X[5, w]) * wgt
+                u1 = u1 - (sx * X[6, w] + sy * X[7, w] + sz * X[8, w]) * wgt
                 mag = np.sqrt(u0 * u0 + u1 * u1)
                 if mag > U[2, w]:
                     sc = U[2, w] / max(mag, 1e-300)
@@ -247,7 +362,33 @@ def rigid_field(a: np.ndarray, local4: np.ndarray, geom: np.ndarray, dims: np.nd
                     u1 *= sc
             out[t, 0] += u0
             out[t, 1] += u1
-            out[t, 2] += fnk[k, w]
+            out[t, 2] += fnk[w]
+    return out
+
+
+@_jit
+def rigid_field(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndarray, dims: np.ndarray,
+                local4: np.ndarray, kern_t: np.ndarray, mu: np.ndarray, cell: np.ndarray, cell_off: np.ndarray,
+                body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray) -> np.ndarray:
+    """One sample of the rigid contact field, (368, 3) N (x, y shear, z normal), from the engine's
+    summed contacts and the raw link and body poses (see :meth:`twin.tactile.field.ContactField._loads`
+    and ``_rigid_pack`` for the model; this is the same computation, segment by segment).
+
+    ``poses`` (R, 7): rows 0..K-1 the K segments' summed contact (total force on the hand F (3) N,
+    normal force Fn N, summed contact normal on the object (3)), then pose rows (position m,
+    quaternion xyzw) composed with the static ``frames`` (R, 8) (see :func:`_frames`): the loaded
+    bodies' field frames and the loaded links' frames. ``seg`` (K, 5) int per segment: shape kind,
+    stick-state row, pose row of its body, pose row of its link, taxel count n_k; ``gidx`` (K, W) server
+    taxel index; ``dims`` (K, 3) the body's analytic shape in its field frame; from the plan:
+    ``local4`` (K, 4, 4 W) the homogeneous taxel data in the link frame, ``kern_t`` (K, W, W) N/m the
+    transposed skin-spread kernel x skin stiffness ([k, from, to]), ``mu`` (K, W), ``cell`` (K, W) m
+    the cell widths, ``cell_off`` (Q, 2) the cell points (in cell widths along sx, sy);
+    ``body_rows`` the stick-state rows of the loaded bodies; ``prm`` (6,): contact range m, min normal
+    N, shear stiffness N/m, skin stiffness N/m, engine shear (0/1), redistribute (0/1)
+    (``FieldParams.springs_redistribute``, see ``ContactField._redistribute``); ``act`` (B, 369) bool
+    and ``anc`` (B, 3, 369) m the stick-slip state (updated in place).
+    """
+    return _rigid(poses, frames, seg, gidx, dims, local4, kern_t, mu, cell, cell_off, body_rows, prm, act, anc)
 
 
 @_jit
@@ -345,15 +486,9 @@ def taxel_poses(lp: np.ndarray, slot: np.ndarray, local: np.ndarray, P: np.ndarr
     L = lp.shape[0]
     R = np.empty((L, 3, 3))
     for l in range(L):
-        x, y, z, w = lp[l, 3], lp[l, 4], lp[l, 5], lp[l, 6]
-        s = 2.0 / (x * x + y * y + z * z + w * w)
-        xs, ys, zs = x * s, y * s, z * s
-        wx, wy, wz = w * xs, w * ys, w * zs
-        xx, xy, xz = x * xs, x * ys, x * zs
-        yy, yz, zz = y * ys, y * zs, z * zs
-        R[l, 0, 0], R[l, 0, 1], R[l, 0, 2] = 1.0 - (yy + zz), xy - wz, xz + wy
-        R[l, 1, 0], R[l, 1, 1], R[l, 1, 2] = xy + wz, 1.0 - (xx + zz), yz - wx
-        R[l, 2, 0], R[l, 2, 1], R[l, 2, 2] = xz - wy, yz + wx, 1.0 - (xx + yy)
+        m = _rot9(lp[l, 3], lp[l, 4], lp[l, 5], lp[l, 6])
+        for a in range(3):
+            R[l, a, 0], R[l, a, 1], R[l, a, 2] = m[3 * a], m[3 * a + 1], m[3 * a + 2]
     for i in range(P.shape[0]):
         l = slot[i]
         for a in range(3):
@@ -440,15 +575,18 @@ def warm_up() -> float:
         return 0.0
     t0 = time.perf_counter()
     W = 2
-    a = np.zeros((1, 35))
-    a[0, [0, 4, 8, 18, 22, 26]] = 1.0
-    act = np.zeros((1, 369), np.bool_)
-    rigid_field(a, np.zeros((1, 4, 4 * W)), np.full(1, GEOM_BOX, np.int64), np.ones((1, 3)), np.zeros((1, W, W)),
-                np.zeros((1, W)), np.full((1, W), 368, np.int64), np.zeros((1, W)), np.zeros((9, 2)),
-                np.zeros(1, np.int64), np.zeros(1, np.int64),
-                act, np.zeros((1, 3, 369)), 4e-3, 1e-4, 2000.0, True, True, np.zeros((369, 3)), np.zeros((1, W)))
-    z = np.zeros(3)
+    poses = np.zeros((3, 7))
+    poses[:, 3] = 1.0
+    poses[1:, 6] = 1.0
+    frames = np.zeros((3, 8))
+    frames[1, 0], frames[1, 7] = 1.0, 1.0
+    seg = np.array([[GEOM_BOX, 0, 1, 2, W]], np.int64)
+    field = (poses, frames, seg, np.zeros((1, W), np.int64), np.ones((1, 3)), np.zeros((1, 4, 4 * W)),
+             np.zeros((1, W, W)), np.zeros((1, W)), np.zeros((1, W)), np.zeros((9, 2)), np.zeros(1, np.int64),
+             np.array([4e-3, 1e-4, 2000.0, 2000.0, 1.0, 1.0]), np.zeros((1, 369), np.bool_), np.zeros((1, 3, 369)))
+    rigid_field(*field)
     maps = (np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9))
+    z = np.zeros(3)
     transduce_sample(np.zeros((1, 3)), *maps, np.zeros((1, 3)), 0.01, np.zeros((1, 1, 3)), 0, z, np.ones(3))
     q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     taxel_poses(q, np.zeros(1, np.int64), np.zeros((1, 3, 4)), np.zeros((1, 3)), np.zeros((1, 3, 3)))
