@@ -102,6 +102,45 @@ def test_compiled_field_equals_reference_in_a_box_trial():
         assert touched > 5
 
 
+def test_fused_sample_equals_the_field_then_the_transducer():
+    """``ContactField.sample`` (field and transducer in one compiled call) gives exactly the field and
+    the readings of ``compute()`` then ``Transducer.sample()``, and the NumPy reference's readings, sample
+    by sample, in the sim backend's box scene under a press-and-sweep motion."""
+    from twin.backends import make_backend
+    from twin.sim.motions import press_and_sweep
+
+    with make_backend("sim") as b:
+        b.reset(seed=2, scene="corrugated_box")
+        w, sensor = b.world, b.sensor
+        fused, tr = sensor.field, sensor.transducer
+        twin_field = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, fused.params)
+        ref_field = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, fused.params, compiled=False)
+        twin_tr, ref_tr = (Transducer.from_params(tr.params, spec=b.spec, baseline=tr.baseline, seed=3)
+                           for _ in range(2))
+        ref_tr.compiled = False
+        tr.reset(seed=3)
+        bodies = sensor._bodies()
+        loaded = 0
+        for q in press_and_sweep(b.spec, duration_s=3.0):
+            b.command(q)
+            for _ in range(w.substeps_per_tick):
+                w.step_physics()
+            f1, c1, n1 = fused.sample(bodies, tr, w.time_s)
+            f2 = twin_field.compute(bodies)
+            c2, n2 = twin_tr.sample(f2, w.time_s)
+            f3 = ref_field.compute(bodies)
+            c3, n3 = ref_tr.sample(f3, w.time_s)
+            np.testing.assert_array_equal(f1, f2)
+            np.testing.assert_array_equal(c1, c2)
+            np.testing.assert_array_equal(n1, n2)
+            np.testing.assert_allclose(f1, f3, atol=1e-9, rtol=0)
+            np.testing.assert_array_equal(c1, c3)
+            np.testing.assert_array_equal(n1, n3)
+            loaded += int(f1[:, 2].sum() > 0)
+        np.testing.assert_array_equal(tr.state.hyst, twin_tr.state.hyst)
+        assert loaded > 5
+
+
 def test_kernel_rotations_and_frames_are_the_fields():
     """The kernel's quaternion -> rotation is PyBullet's ``getMatrixFromQuaternion`` to the bit, and its
     frame composition is the field's double-precision ``_compose``."""
@@ -182,8 +221,8 @@ def test_the_reference_path_can_be_selected():
 
 def test_warm_up_compiles_every_kernel():
     assert kernels.warm_up() >= 0.0
-    for fn in (kernels.rigid_field, kernels.transduce_sample, kernels.predict_block, kernels.taxel_poses,
-               kernels.soft_indent):
+    for fn in (kernels.rigid_field, kernels.transduce_sample, kernels.rigid_sample, kernels.predict_block,
+               kernels.taxel_poses, kernels.soft_indent):
         assert fn.signatures, fn
 
 

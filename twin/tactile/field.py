@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import pybullet as p
@@ -46,6 +46,9 @@ import pybullet as p
 from twin.hand import HandSpec
 from twin.sim.world import base_frame_pose, base_inertial_inverse
 from twin.tactile import kernels
+
+if TYPE_CHECKING:  # annotations only
+    from twin.tactile.transducer import Transducer
 
 GEOM_SPHERE, GEOM_BOX, GEOM_CYLINDER, GEOM_MESH, GEOM_PLANE, GEOM_CAPSULE = 2, 3, 4, 5, 6, 7
 
@@ -595,6 +598,27 @@ class ContactField:
         """
         rigid, soft, got = self._rigid_load(bodies)
         return self._field(rigid, soft, got)
+
+    def sample(self, bodies: list[BodyRef], transducer: Transducer, t_s: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One sensor sample at ``t_s`` s: the field of :meth:`compute` (368, 3) N and
+        ``transducer.sample(field, t_s)``: counts (368, 3) uint16 and their reading (368, 3) N.
+
+        When the compiled kernels handle both (only analytic rigid bodies carry load and
+        ``transducer.kernel_args`` gives the transducer's kernel arguments), the field and the
+        transducer run in one compiled call (:func:`kernels.rigid_sample`); the results are the same.
+        """
+        rigid, soft, got = self._rigid_load(bodies)
+        if got is not None and not soft and self.compiled and got[0].compiled:
+            targs = transducer.kernel_args(t_s)
+            if targs is not None:
+                plan = got[0]
+                out, counts, newtons = kernels.rigid_sample(*self._kernel_args(rigid, plan, got[1]), *targs)
+                self._r_engaged.update(plan.rows)
+                return out, counts, newtons
+        out = self._field(rigid, soft, got)
+        counts, newtons = transducer.sample(out, t_s)
+        return out, counts, newtons
 
     def _rigid_load(self, bodies: list[BodyRef]) -> tuple[list[BodyRef], list[BodyRef], tuple | None]:
         """The rigid and soft bodies of ``bodies`` and :meth:`_gather` of the rigid ones' contacts (None

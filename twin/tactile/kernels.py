@@ -12,6 +12,8 @@ against:
 * :func:`transduce_sample` - the per-module linear maps (spread, Poisson shear, coupling,
   sensitivity) on the modules that carry load, the hysteresis play operator, the rest reading,
   rounding and the reading in newtons.
+* :func:`rigid_sample` - both in one call (a compiled call costs microseconds right after a physics
+  step, mostly in passing its arguments).
 
 The kernels are plain loops in IEEE double precision (no ``fastmath``): they reproduce the
 reference to rounding (sums are taken in another order than NumPy's BLAS and pairwise
@@ -458,6 +460,20 @@ def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_
 
 
 @_jit
+def rigid_sample(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndarray, dims: np.ndarray,
+                 local4: np.ndarray, kern_t: np.ndarray, mu: np.ndarray, cell: np.ndarray, cell_off: np.ndarray,
+                 body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray, perm3: np.ndarray,
+                 blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray, band_half: float, rest: np.ndarray,
+                 i: int, baseline: np.ndarray, nominal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`rigid_field` then :func:`transduce_sample` of its field, in one call (arguments as
+    theirs): the field (368, 3) N, counts (368, 3) uint16 and newtons (368, 3) N."""
+    out = _rigid(poses, frames, seg, gidx, dims, local4, kern_t, mu, cell, cell_off, body_rows, prm, act, anc)
+    c, nw = _transduce(out.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1),
+                       baseline, nominal)
+    return out, c.reshape(out.shape), nw.reshape(out.shape)
+
+
+@_jit
 def predict_block(bits: np.ndarray, noise: np.ndarray, drift: np.ndarray, rest: np.ndarray, i: int,
                   d0: np.ndarray, a: float, mul3: np.ndarray, off3: np.ndarray, std3: np.ndarray,
                   baseline: np.ndarray, stepping: bool) -> None:
@@ -586,6 +602,7 @@ def warm_up() -> float:
              np.array([4e-3, 1e-4, 2000.0, 2000.0, 1.0, 1.0]), np.zeros((1, 369), np.bool_), np.zeros((1, 3, 369)))
     rigid_field(*field)
     maps = (np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9))
+    rigid_sample(*field, *maps, np.zeros((368, 3)), 0.01, np.zeros((1, 368, 3)), 0, np.zeros(1104), np.ones(1104))
     z = np.zeros(3)
     transduce_sample(np.zeros((1, 3)), *maps, np.zeros((1, 3)), 0.01, np.zeros((1, 1, 3)), 0, z, np.ones(3))
     q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])

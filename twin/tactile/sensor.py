@@ -149,8 +149,11 @@ class SimTactileSensor:
         self._count = 0
         self._rest = self._make(self._next_t, np.zeros((self.field.n, 3)))
 
-    def _make(self, t_s: float, forces: np.ndarray) -> TactileSample:
-        counts, newtons = self.transducer.sample(forces, t_s)
+    def _make(self, t_s: float, forces: np.ndarray, readings: tuple[np.ndarray, np.ndarray] | None = None
+              ) -> TactileSample:
+        """The sample of the field ``forces`` (368, 3) N at ``t_s`` s; ``readings``: its counts and newtons
+        if taken already (else the transducer takes them)."""
+        counts, newtons = self.transducer.sample(forces, t_s) if readings is None else readings
         self._count += 1
         return TactileSample(time_s=t_s, counts=counts, forces_N=newtons, true_forces_N=forces, message=self._count)
 
@@ -165,7 +168,8 @@ class SimTactileSensor:
 
     def sample_now(self, t_s: float) -> TactileSample:
         """Compute one sample at ``t_s`` from the current physics state (not queued)."""
-        return self._make(t_s, self.field.compute(self._bodies()))
+        forces, counts, newtons = self.field.sample(self._bodies(), self.transducer, t_s)
+        return self._make(t_s, forces, (counts, newtons))
 
     def maybe_sample(self, t_s: float) -> TactileSample | None:
         """Call after every physics step: samples if a sample time is due and queues it."""

@@ -501,10 +501,10 @@ class Transducer:
         return counts, c
 
     def kernel_args(self, t_s: float) -> tuple | None:
-        """The transducer's arguments of :func:`kernels.transduce_sample` (after the forces) for a sample
-        at ``t_s`` s, the clock and the random part advanced as :meth:`sample` does (the caller runs the
-        kernel at once: it updates the play operator's state in place); None (nothing advanced) where
-        the compiled kernels are not used."""
+        """The transducer's arguments of :func:`kernels.transduce_sample` (after the forces) and
+        :func:`kernels.rigid_sample` for a sample at ``t_s`` s, the clock and the random part advanced as
+        :meth:`sample` does (the caller runs the kernel at once: it updates the play operator's state
+        in place); None (nothing advanced) where the compiled kernels are not used."""
         if not self._use_kernels():
             return None
         i = self._advance(t_s)
