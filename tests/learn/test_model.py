@@ -77,3 +77,28 @@ def test_dead_tokens_masked_from_attention():
         TactileModel(ModelConfig(alive=[False] * 19))
     with pytest.raises(ValueError, match="kind"):
         TactileModel(ModelConfig(kind="transformer"))
+
+
+@pytest.mark.parametrize("kind", MODEL_KINDS)
+def test_residual_outputs_predict_the_change_from_the_input(kind):
+    """Same parameters as Table I; zero heads predict "nothing changes"; every unroll path agrees."""
+    torch.manual_seed(0)
+    m = build_model(kind, residual_outputs=True)
+    assert parameter_counts(m)["total"] == EXPECTED[kind]
+    B, T = 2, 9
+    tac, jnt = torch.rand(B, T, 19, 48), torch.rand(B, T, 16)
+    with torch.no_grad():
+        a = m.forward_sequence(tac, jnt)
+        b = m.forward_sequence_stepwise(tac, jnt)
+        c = m.forward_sequence_closed_loop(tac, jnt, 0.0)
+        for x, y, z in zip(a[:3], b[:3], c[:3]):
+            assert torch.allclose(x, y, atol=1e-5) and torch.allclose(x, z, atol=1e-5)
+        assert (a.joint < 0).any() or (a.joint - jnt).abs().max() > 0  # a plain linear change, no LeakyReLU
+        for head in (m.head_joint, m.head_leader, m.head_tactile):
+            head.weight.zero_()
+            head.bias.zero_()
+        z = m.forward_sequence(tac, jnt)
+    assert torch.equal(z.joint, jnt) and torch.equal(z.leader, jnt)
+    assert torch.equal(z.tactile, tac.reshape(B, T, 912))
+    with pytest.raises(ValueError, match="residual_outputs"):
+        m.heads(torch.zeros(1, 500))

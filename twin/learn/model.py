@@ -10,6 +10,12 @@ All tensors are in *normalised* space (per-channel [0.1, 0.9], see ``twin.learn.
     h -> three heads, each Linear + LeakyReLU: next follower joints (16), next leader joints (16),
          next tactile (912, token-flat order = HandSpec.token_flat)
 
+``ModelConfig.residual_outputs`` (off by default: Table I as published) makes the three heads predict
+the change from this tick's input instead of the next value: joint = joint_in + Linear(h), leader =
+joint_in + Linear(h), tactile = tactile_in + Linear(h), without the LeakyReLU (a rectified change could
+not be negative). Same layers and parameters; "nothing changes" is then the zero output, which a
+randomly initialised network is close to, instead of an identity the LSTM has to learn first.
+
 Ablations (``ModelConfig.kind``): ``"lstm_only"`` replaces the ViT by one Linear 912 -> 20;
 ``"vit_only"`` replaces the LSTMCell by a Linear 36 -> 500 followed by tanh (no recurrence; the
 returned "state" is (h, zeros) so analysis code treats all three alike).
@@ -64,6 +70,7 @@ class ModelConfig:
     hidden: int = 500  # LSTM (or FC for vit_only) output size
     leaky_slope: float = 0.01  # LeakyReLU negative slope of the output heads
     mask_dead_tokens: bool = True  # dead modules are padded keys in attention
+    residual_outputs: bool = False  # heads predict the change from the input (no LeakyReLU); False = Table I
     alive: list[bool] = field(default_factory=lambda: [True] * N_TOKENS)  # (19,) from HandSpec.tokens.alive
 
     def validate(self) -> None:
@@ -267,8 +274,10 @@ class TactileModel(nn.Module):
         """
         return self.encoder(tactile, return_attention)
 
-    def step(self, features: Tensor, joints: Tensor, state: State | None = None) -> tuple[StepOutput, State]:
-        """One recurrent step: features (B, d), joints (B, 16), state (h, c) or None -> (StepOutput, state)."""
+    def step(self, features: Tensor, joints: Tensor, state: State | None = None,
+             tactile: Tensor | None = None) -> tuple[StepOutput, State]:
+        """One recurrent step: features (B, d), joints (B, 16), state (h, c) or None -> (StepOutput, state).
+        ``tactile`` (B, 19, 48): the tick's tactile input (needed with ``cfg.residual_outputs``)."""
         x = torch.cat([features, joints.to(features.dtype)], dim=-1)
         if self.recurrent:
             if state is None:
@@ -277,9 +286,17 @@ class TactileModel(nn.Module):
         else:
             h = torch.tanh(self.cell(x))
             c = torch.zeros_like(h)
-        return self.heads(h), (h, c)
+        return self.heads(h, joints, tactile), (h, c)
 
-    def heads(self, h: Tensor) -> StepOutput:
+    def heads(self, h: Tensor, joints: Tensor | None = None, tactile: Tensor | None = None) -> StepOutput:
+        """h (..., hidden) -> StepOutput. ``joints`` (..., 16) and ``tactile`` (..., 19, 48) or (..., 912)
+        are this tick's inputs, needed only with ``cfg.residual_outputs``."""
+        if self.cfg.residual_outputs:
+            if joints is None or tactile is None:
+                raise ValueError("residual_outputs: heads() needs this tick's joints and tactile inputs")
+            j = joints.to(h.dtype)
+            tac = tactile.reshape(*h.shape[:-1], N_TACTILE).to(h.dtype)
+            return StepOutput(j + self.head_joint(h), j + self.head_leader(h), tac + self.head_tactile(h))
         s = self.cfg.leaky_slope
         return StepOutput(F.leaky_relu(self.head_joint(h), s), F.leaky_relu(self.head_leader(h), s),
                           F.leaky_relu(self.head_tactile(h), s))
@@ -288,7 +305,7 @@ class TactileModel(nn.Module):
                 return_attention: bool = False):
         """One tick: tactile (B, 19, 48), joints (B, 16) -> (StepOutput, state[, attention (B, L, 19)])."""
         feat, att = self.encode(tactile, return_attention)
-        out, state = self.step(feat, joints, state)
+        out, state = self.step(feat, joints, state, tactile)
         return (out, state, att) if return_attention else (out, state)
 
     def forward_sequence(self, tactile: Tensor, joints: Tensor, state: State | None = None,
@@ -308,7 +325,7 @@ class TactileModel(nn.Module):
         else:
             H = torch.tanh(self.cell(x))
             state = (H[:, -1], torch.zeros_like(H[:, -1]))
-        out = self.heads(H)
+        out = self.heads(H, joints, tactile)
         return SequenceOutput(out.joint, out.leader, out.tactile, H if return_hidden else None, att, state)
 
     def forward_sequence_stepwise(self, tactile: Tensor, joints: Tensor, state: State | None = None,
