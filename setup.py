@@ -1,7 +1,7 @@
 """Packaging glue: ship the repository's data folders inside the wheel.
 
 The data lives at the repository root (``urdf/``, ``objects/``, ``calibration/``,
-``training/``) so a source checkout reads it in place; a wheel carries the same
+``training/``, ``policies/``) so a source checkout reads it in place; a wheel carries the same
 files as the package ``twin._assets`` (see :mod:`twin.assets`).
 """
 from pathlib import Path
@@ -9,7 +9,7 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 ROOT = Path(__file__).parent
-ASSET_DIRS = ["urdf", "objects", "calibration", "training"]
+ASSET_DIRS = ["urdf", "objects", "calibration", "training", "policies"]
 
 packages = find_packages(include=["twin", "twin.*"])
 package_dir = {}

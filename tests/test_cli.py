@@ -25,7 +25,6 @@ MISTAKES: list[tuple[list[str], tuple[str, ...]]] = [
     (["calibrate", "--name", "mine", "--rest", "rest.json", "--loaded", "gone.json"], ("--loaded", "gone.json")),
     (["calibrate", "--name", "mine", "--rest", "rest.json", "--base", "nope"], ("--base", "uskin_default")),
     # run
-    (["run", "--controller", "policy"], ("--checkpoint", "twin train")),
     (["run", "--controller", "policy", "--checkpoint", "missing.pt"], ("--checkpoint", "missing.pt")),
     (["run", "--controller", "replay"], ("--trial",)),
     (["run", "--trial", "missing.h5", "--controller", "replay"], ("--trial", "missing.h5")),
@@ -53,7 +52,6 @@ MISTAKES: list[tuple[list[str], tuple[str, ...]]] = [
     (["eval", "--seeds", "0"], ("--seeds", ">= 1")),
     (["eval", "--orientations", "200"], ("--orientations", "0..180")),
     (["eval", "--orientations"], ("--orientations",)),
-    (["eval", "--controller", "policy"], ("--checkpoint",)),
     (["eval", "--controller", "replay"], ("--replay-from", "DIR")),
     (["eval", "--replay-from", "."], ("--replay-from", "only replay")),
     (["eval", "--controller", "replay", "--replay-from", "nope"], ("--replay-from", "nope", "no such folder")),
@@ -136,7 +134,7 @@ def test_a_mistake_is_one_line_exit_2_naming_the_flag(argv, words, tmp_path, mon
 
 
 @pytest.mark.parametrize("argv,words", [
-    (["run", "--controller", "policy"], ("--checkpoint",)),
+    (["run", "--controller", "policy", "--checkpoint", "missing.pt"], ("--checkpoint", "missing.pt")),
     (["run", "--backend", "real"], ("--config", "emulators")),
     (["eval", "--seeds", "0"], ("--seeds",)),
     (["run", "--demo-config", "typo.toml"], ("--demo-config", "max_align_pull")),

@@ -28,3 +28,6 @@ def test_wheel_install_finds_assets(tmp_path):
     info = json.loads(out.stdout)
     assert info["taxels"] == 368
     assert "site-packages" in info["urdf"] and str(REPO) not in info["urdf"]
+    pol = subprocess.run([str(py), "-c", "from twin.assets import shipped_policy; print(shipped_policy())"],
+                         cwd=elsewhere, capture_output=True, text=True, check=True, env=installed_only)
+    assert "site-packages" in pol.stdout and pol.stdout.strip().endswith("policy.pt")

@@ -1,4 +1,4 @@
-"""Find the data folders (``urdf/``, ``objects/``, ``calibration/``, ``training/``).
+"""Find the data folders (``urdf/``, ``objects/``, ``calibration/``, ``training/``, ``policies/``).
 
 A source checkout reads them at the repository root; an installed wheel carries
 them as the package ``twin._assets`` (see ``setup.py``). The TOML configs of ``training/``,
@@ -11,7 +11,8 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-ASSET_KINDS = ("urdf", "objects", "calibration", "training")
+ASSET_KINDS = ("urdf", "objects", "calibration", "training", "policies")
+DEFAULT_POLICY = "vit_lstm_sim"  # policies/<name>/policy.pt: `--controller policy` without --checkpoint
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -73,3 +74,9 @@ def find_config(kind: str, name_or_path: str | Path) -> Path:
         return shipped
     raise FileNotFoundError(f"{name_or_path}: no such file, and no shipped {kind} config of that name "
                             f"(shipped: {', '.join(list_configs(kind))}; in {asset_dir(kind)})")
+
+
+def shipped_policy(name: str = DEFAULT_POLICY) -> Path:
+    """``policies/<name>/policy.pt`` (an exported policy: fp16 weights, model.json, normalizer.json,
+    card.json); FileNotFoundError naming it when it is not shipped."""
+    return asset_path("policies", f"{name}/policy.pt")

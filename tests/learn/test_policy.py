@@ -79,3 +79,51 @@ def test_policy_equals_teacher_forced_model_at_ratio_zero(trained_run, trial_dir
 def test_policy_module_does_not_import_pybullet():
     code = "import sys, twin.learn.policy, twin.learn.train; sys.exit(int('pybullet' in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_exported_policy_is_small_fp16_and_acts_like_its_checkpoint(trained_run, trial_dirs, hand, tmp_path):
+    import json
+
+    import torch
+
+    from twin.learn.checkpoint import export_policy, read_checkpoint
+
+    path = export_policy(trained_run.best, tmp_path / "pol", {"data": "synthetic"})
+    blob = read_checkpoint(path)
+    assert all(v.dtype == torch.float16 for v in blob["model"].values() if v.is_floating_point())
+    assert blob["optimizer"] == {} and path.stat().st_size < 0.6 * trained_run.best.stat().st_size
+    card = json.loads((path.parent / "card.json").read_text())
+    assert card["data"] == "synthetic" and card["step"] == blob["step"] and "[optim]" in card["training_config_toml"]
+    trial = read_trial(sorted(trial_dirs["sim"].glob("*.h5"))[0])
+    full = _loop(load_policy(trained_run.best), ReplayHand(hand, trial), 20)
+    half = _loop(load_policy(path), ReplayHand(hand, trial), 20)
+    assert np.abs(full - half).max() < 0.02  # rad: fp16 weights, fp32 arithmetic
+
+
+def test_export_policy_names_a_bad_checkpoint(tmp_path):
+    bad = tmp_path / "best.pt"
+    bad.write_bytes(b"not a checkpoint")
+    r = subprocess.run([sys.executable, "-m", "twin", "export-policy", str(bad), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and str(bad) in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o" / "policy.pt").exists()
+
+
+def test_the_shipped_policy_runs_without_a_checkpoint_argument(tmp_path):
+    """`twin run --backend sim --controller policy` on a fresh clone: the shipped ViT-LSTM is used."""
+    import json
+
+    from twin.assets import shipped_policy
+    from twin.learn.checkpoint import load_trained
+
+    path = shipped_policy()
+    model, _, blob = load_trained(path)
+    card = json.loads((path.parent / "card.json").read_text())
+    assert model.cfg.kind == "vit_lstm" and blob["step"] == card["step"] > 0
+    assert path.stat().st_size < 5e6  # bytes: fp16, no optimiser state
+    out = tmp_path / "p.h5"
+    r = subprocess.run([sys.executable, "-m", "twin", "run", "--backend", "sim", "--controller", "policy",
+                        "--ticks", "15", "--no-eval", "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    meta = read_trial(out).meta
+    assert meta.controller == "policy" and read_trial(out).n_ticks == 15

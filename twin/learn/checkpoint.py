@@ -7,11 +7,16 @@ A run directory holds::
     model.json        ModelConfig (kind, sizes, alive mask)
     normalizer.json   per-channel bounds fitted on the training split
     last.pt, best.pt  {"format", "version", "step", "model", "optimizer", "scaler", "rng", "best_val"}
+
+An exported policy (:func:`export_policy`, ``twin export-policy``) is the same format with the model's
+tensors in fp16 and no optimiser state (a few MB), beside the same two sidecars and ``card.json``
+(where the weights came from: the training config, step, data, wall time, machine).
 """
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +30,8 @@ FORMAT = "twin.learn.checkpoint"
 VERSION = 1
 MODEL_JSON = "model.json"
 NORMALIZER_JSON = "normalizer.json"
+POLICY_PT = "policy.pt"
+CARD_JSON = "card.json"
 
 
 class CheckpointError(ValueError):
@@ -97,3 +104,33 @@ def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu") ->
     except ValueError as exc:
         raise CheckpointError(str(exc)) from exc
     return model.to(device).eval(), norm, blob
+
+
+def export_policy(checkpoint: str | os.PathLike, out_dir: str | os.PathLike,
+                  card: dict[str, Any] | None = None) -> Path:
+    """Write ``out_dir/policy.pt`` (the model of ``checkpoint`` in fp16, no optimiser state), its
+    model.json and normalizer.json, and ``card.json``: ``card`` plus the source step, the checkpoint's
+    ``extra`` and the training config (config.toml beside the checkpoint, as text). Atomic per file.
+    The result loads with :func:`load_trained` like any checkpoint (weights cast back to fp32)."""
+    src = Path(checkpoint)
+    blob = read_checkpoint(src)
+    load_trained(src)  # the sidecars must match the weights before anything is written
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    half = {k: (v.half() if v.is_floating_point() else v) for k, v in blob["model"].items()}
+    model = TactileModel(load_model_config(src.parent))
+    model.load_state_dict(half)
+    model.half()
+    extra = dict(blob.get("extra") or {})
+    save_checkpoint(out / POLICY_PT, model=model, step=int(blob["step"]), best_val=float(blob.get("best_val", "inf")),
+                    extra={**extra, "dtype": "float16", "exported_from": src.name})
+    for name in (MODEL_JSON, NORMALIZER_JSON):
+        tmp = out / f".{name}.{os.getpid()}.tmp"
+        shutil.copyfile(src.parent / name, tmp)
+        os.replace(tmp, out / name)
+    cfg_path = src.parent / "config.toml"
+    info = {**(card or {}), "step": int(blob["step"]), "source_checkpoint": src.name,
+            "checkpoint_extra": {k: v for k, v in extra.items() if isinstance(v, (int, float, str, bool, dict, list))},
+            "training_config_toml": cfg_path.read_text() if cfg_path.is_file() else None}
+    atomic_write_text(out / CARD_JSON, json.dumps(info, indent=1, default=str))
+    return out / POLICY_PT

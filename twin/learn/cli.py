@@ -1,4 +1,4 @@
-"""`twin train` and `twin analyze`."""
+"""`twin train`, `twin export-policy` and `twin analyze`."""
 from __future__ import annotations
 
 import argparse
@@ -18,6 +18,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
+
+    x = sub.add_parser("export-policy", help="a small fp16 copy of a checkpoint to run or ship (policy.pt + sidecars)")
+    x.add_argument("checkpoint", help="a .pt from twin train (model.json, normalizer.json, config.toml beside it)")
+    x.add_argument("--out", required=True, help="output directory (e.g. policies/my_policy)")
+    x.add_argument("--card", action="append", default=[], metavar="KEY=VALUE",
+                   help="a fact for card.json (data plan, wall time, machine, ...), repeatable")
+    x.set_defaults(func=_export)
 
     a = sub.add_parser("analyze", help="attention per finger and PCA of the LSTM state (PNG)")
     a.add_argument("--checkpoint", default=None, help="a .pt from twin train (model.json, normalizer.json beside it)")
@@ -55,6 +62,24 @@ def _train(args: argparse.Namespace) -> int:
         print(json.dumps({"out_dir": str(res.out_dir), "last": str(res.last), "best": str(res.best), "step": res.step,
                           "parameters": res.parameters["total"], "val": res.val, "best_success": res.best_success},
                          indent=1))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from twin.learn.checkpoint import CheckpointError, export_policy
+
+    card = {}
+    for item in args.card:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError("--card", f"expected KEY=VALUE, got {item!r}")
+        card[key] = value
+    try:
+        path = export_policy(args.checkpoint, args.out, card)
+    except CheckpointError as exc:
+        print(f"twin export-policy: {exc}", file=sys.stderr)
+        return 2
+    print(f"{path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 

@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=SEED, default=0, help="scene and randomisation seed, >= 0")
     p.add_argument("--controller", choices=["demo", "hold", "replay", "policy"], default=None,
                    help="default: demo on sim, replay (open loop) on replay/real")
-    p.add_argument("--checkpoint", type=Path, help="policy checkpoint (--controller policy)")
+    p.add_argument("--checkpoint", type=Path, help="policy checkpoint (--controller policy; default: the shipped policies/vit_lstm_sim)")
     p.add_argument("--closed-loop-ratio", type=RATIO, default=0.5, help="policy: 0..1 (default 0.5)")
     p.add_argument("--trial", type=Path, help="trial file to replay (replay backend / replay controller)")
     p.add_argument("--config", type=Path, help="backend config TOML (real: CAN + xela_server settings)")
@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     e = sub.add_parser("eval", help="success tables (object × orientation, k/n and %%) for a controller")
     e.add_argument("--controller", choices=["demo", "hold", "replay", "policy"], default="demo")
-    e.add_argument("--checkpoint", type=Path, help="policy checkpoint (--controller policy)")
+    e.add_argument("--checkpoint", type=Path, help="policy checkpoint (--controller policy; default: the shipped policies/vit_lstm_sim)")
     e.add_argument("--closed-loop-ratio", type=RATIO, default=0.5, help="policy: 0..1 (default 0.5)")
     e.add_argument("--objects", nargs="+", default=None, metavar="NAME|FILE.toml",
                    help="shipped names or object files (objects/*.toml format); default: the 4 trained objects")
@@ -138,8 +138,13 @@ def _existing_file(path: Path | None, flag: str, what: str) -> None:
 def check_controller_args(args: argparse.Namespace, controller: str) -> None:
     """The files a controller needs (``--checkpoint`` for policy), given and present, before anything runs."""
     if controller == "policy" and args.checkpoint is None:
-        raise UsageError("--checkpoint", "--controller policy needs a checkpoint: a .pt from `twin train` "
-                                         "(e.g. --checkpoint runs/vit_lstm/best.pt)")
+        from twin.assets import shipped_policy
+
+        try:  # the shipped ViT-LSTM (policies/), trained on simulated demonstrations
+            args.checkpoint = shipped_policy()
+        except FileNotFoundError:
+            raise UsageError("--checkpoint", "--controller policy needs a checkpoint: a .pt from `twin train` "
+                                             "(e.g. --checkpoint runs/vit_lstm/best.pt)") from None
     _existing_file(args.checkpoint, "--checkpoint", "checkpoint file")
 
 
