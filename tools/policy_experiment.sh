@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
+# Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
+#   bash tools/policy_experiment.sh [collect|train|export|tables|all]   (default: all)
+# Seeds: training scenes from 2000, validation scenes 1000-1007 (training/sim_demo_vit_lstm.toml),
+# reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
+set -euo pipefail
+step=${1:-all}
+W=${WORKERS:-2}
+TRAIN_SEEDS=$(seq 2000 2011)
+REPORT_SEED=${REPORT_SEED:-5000}
+CONFIG=${CONFIG:-training/sim_demo_vit_lstm_residual.toml}   # the shipped recipe; sim_demo_vit_lstm.toml = Table I as published
+RUN=runs/$(basename "$CONFIG" .toml)
+
+if [[ $step == collect || $step == all ]]; then
+  # The scripted demonstrator; long objects with search (up to 3 runs per scene, the first success
+  # kept, every run listed in the trial file). Failures are kept, tagged, and left out of training by
+  # the dataset loader. Fewer bag and short-object scenes: a soft (FEM) trial costs ~5x a rigid one.
+  L=data/sim_demo/long
+  twin collect --out $L --objects corrugated_box --orientations 45 90 135 --seed-list $(seq 2000 2011) \
+    --option attempts=3 --workers "$W"
+  twin collect --out $L --objects pet_bottle_bag --orientations 45 90 --seed-list $(seq 2000 2005) \
+    --option attempts=3 --workers "$W"
+  twin collect --out $L --objects pet_bottle_bag --orientations 135 --seed-list $(seq 2000 2003) \
+    --option attempts=3 --workers "$W"
+  twin collect --out data/sim_demo/short --objects sponge stuffed_apple --orientations 90 \
+    --seed-list $(seq 2000 2004) --workers "$W"
+fi
+if [[ $step == train || $step == all ]]; then
+  resume=(); [[ -f $RUN/last.pt ]] && resume=(--resume)
+  twin train --config "$CONFIG" "${resume[@]}"
+  twin analyze --curves "$RUN" --out "$RUN/report"
+fi
+if [[ $step == export || $step == all ]]; then
+  twin export-policy "$RUN/best.pt" --out policies/vit_lstm_sim \
+    --card data="data/sim_demo (tools/policy_experiment.sh collect)" --card config="$CONFIG"
+fi
+if [[ $step == tables || $step == all ]]; then
+  P=policies/vit_lstm_sim/policy.pt
+  twin eval --table II --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table2_vit_lstm
+  twin eval --table II --controller demo --first-seed "$REPORT_SEED" --workers "$W" --out runs/table2_demo
+  twin eval --table III --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table3_vit_lstm
+  twin eval --table IV --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table4_vit_lstm
+  twin eval --table IV --controller replay --replay-from data/sim_demo --first-seed "$REPORT_SEED" --workers "$W" --out runs/table4_replay
+  twin eval --table V --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table5_vit_lstm
+  twin analyze --checkpoint $P data/sim_demo/long --out runs/analysis_vit_lstm
+fi
