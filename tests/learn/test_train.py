@@ -75,6 +75,26 @@ def test_resume_continues(trained_run, tmp_path):
         raise AssertionError("a fresh run over an existing one must refuse")
 
 
+def test_chunks_until_a_step_equal_one_run(tmp_path, trial_dirs):
+    """--until stops a chunk on the full schedule; resumed chunks give the weights of one run."""
+    def cfg() -> TrainConfig:
+        c = TrainConfig()
+        c.data.sources = [SourceConfig(path=str(trial_dirs["sim"]), weight=1.0, name="sim")]
+        c.data.val_fraction = 0.25
+        c.optim = OptimConfig(steps=6, batch_size=2, lr=1e-3, lr_schedule="cosine", warmup_steps=2,
+                              log_every=2, val_every=0, ckpt_every=0, device="cpu")
+        return c
+
+    one = train(cfg(), out_dir=tmp_path / "one", progress=False, tensorboard=False)
+    part = train(cfg(), out_dir=tmp_path / "chunks", until=4, progress=False, tensorboard=False)
+    assert part.step == 4 and torch.load(part.last, weights_only=True)["step"] == 4
+    rest = train(cfg(), out_dir=tmp_path / "chunks", resume=True, progress=False, tensorboard=False)
+    assert rest.step == 6
+    a = torch.load(one.last, weights_only=True)["model"]
+    b = torch.load(rest.last, weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_shipped_configs_load_and_smoke_trains(tmp_path, trial_dirs):
     from twin.cli import main
     from twin.config import save_config

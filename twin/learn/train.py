@@ -400,8 +400,13 @@ def _check_eval_scenes(scenes: list[EvalScene]) -> None:
 
 def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device: str | None = None,
           steps: int | None = None, resume: bool = False, progress: bool = True, tensorboard: bool = True,
-          config_path: str | None = None, sim_evaluator: SimEvaluator | None = None) -> TrainResult:
+          config_path: str | None = None, sim_evaluator: SimEvaluator | None = None,
+          until: int | None = None) -> TrainResult:
     """Train ``cfg`` (overrides: ``out_dir``, ``device``, ``steps``); ``resume`` continues from last.pt.
+
+    ``until``: stop after this step of the ``steps``-long schedule (one chunk of a long run: the
+    learning rate follows the whole schedule, the chunk ends with a validation, or the sim evaluation,
+    and last.pt; a later call with ``resume`` continues it).
 
     ``sim_evaluator`` runs the closed-loop evaluation on ``cfg.eval_scenes`` (needed when the config has
     eval scenes; the training loop itself never runs the sim).
@@ -420,15 +425,18 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
     dist_info, dev = init_distributed(oc.device)
     try:
         return _train(cfg, out, dev, dist_info, resume, progress and dist_info.is_main,
-                      tensorboard and dist_info.is_main, sim_evaluator)
+                      tensorboard and dist_info.is_main, sim_evaluator, until)
     finally:
         if dist_info.initialized_here:
             dist.destroy_process_group()
 
 
 def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, resume: bool, progress: bool,
-           tensorboard: bool, sim_evaluator: SimEvaluator | None) -> TrainResult:
+           tensorboard: bool, sim_evaluator: SimEvaluator | None, until: int | None = None) -> TrainResult:
     oc = cfg.optim
+    if until is not None and until < 1:
+        raise ValueError(f"until must be >= 1, got {until}")
+    stop = oc.steps if until is None else min(int(until), oc.steps)
     rank, world, main = dist_info.rank, dist_info.world, dist_info.is_main
     shard([None] * oc.batch_size, 0, world)  # raises unless batch_size is a multiple of the processes
     if oc.num_threads > 0:
@@ -546,7 +554,7 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
     bar = tqdm(total=oc.steps, initial=step, desc=f"train {cfg.model.kind}", unit="step", disable=not progress,
                file=sys.stderr, dynamic_ncols=True)
     t0, n_seq = time.perf_counter(), 0
-    while step < oc.steps:
+    while step < stop:
         draws = sampler.draw(oc.batch_size)  # the same global batch on every rank
         seqs = shard([ds.train[s][i] for s, i in draws], rank, world)
         batch = collate(seqs, norm)
@@ -578,12 +586,12 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
                 log.scalars(step, {"train/lr": lr, "train/grad_norm": grad_norm, "train/loss_global": loss})
             window = {}
             bar.set_postfix(loss=f"{loss:.4g}", lr=f"{lr:.2g}", seq_s=f"{n_seq / (time.perf_counter() - t0):.1f}")
-        sim_eval_due = cfg.sim_eval and step % cfg.eval_every_steps == 0 and step < oc.steps
+        sim_eval_due = cfg.sim_eval and step % cfg.eval_every_steps == 0 and step < stop
         if main and sim_eval_due:
             sim_eval_now()  # validates too
-        elif main and oc.val_every and step % oc.val_every == 0 and step < oc.steps:
+        elif main and oc.val_every and step % oc.val_every == 0 and step < stop:
             validate_now()
-        if main and oc.ckpt_every and step % oc.ckpt_every == 0 and step < oc.steps:
+        if main and oc.ckpt_every and step % oc.ckpt_every == 0 and step < stop:
             save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
                             best_val=best_val, extra=extra())
     bar.close()
