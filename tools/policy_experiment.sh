@@ -9,7 +9,8 @@ step=${1:-all}
 W=${WORKERS:-2}
 TRAIN_SEEDS=$(seq 2000 2011)
 REPORT_SEED=${REPORT_SEED:-5000}
-CONFIG=${CONFIG:-training/sim_demo_vit_lstm_residual.toml}   # the shipped recipe; sim_demo_vit_lstm.toml = Table I as published
+CONFIG=${CONFIG:-training/sim_demo_vit_lstm.toml}   # the shipped recipe (Table I); ..._residual.toml: residual heads
+UNTIL=${UNTIL:-350}   # the shipped weights: step 350 of the config's 1000-step schedule (residual: 600)
 RUN=runs/$(basename "$CONFIG" .toml)
 
 if [[ $step == collect || $step == all ]]; then
@@ -28,11 +29,11 @@ if [[ $step == collect || $step == all ]]; then
 fi
 if [[ $step == train || $step == all ]]; then
   resume=(); [[ -f $RUN/last.pt ]] && resume=(--resume)
-  twin train --config "$CONFIG" "${resume[@]}"
+  twin train --config "$CONFIG" --until "$UNTIL" "${resume[@]}"
   twin analyze --curves "$RUN" --out "$RUN/report"
 fi
 if [[ $step == export || $step == all ]]; then
-  twin export-policy "$RUN/best.pt" --out policies/vit_lstm_sim \
+  twin export-policy "$RUN/last.pt" --out policies/vit_lstm_sim \
     --card data="data/sim_demo (tools/policy_experiment.sh collect)" --card config="$CONFIG"
 fi
 if [[ $step == tables || $step == all ]]; then
