@@ -48,6 +48,7 @@ check 0 twin render "$trial" -o trial.mp4 --quiet
 check 0 twin info
 check 0 twin configs
 check 0 twin run --backend replay
+check 0 twin run --backend sim --controller policy --ticks 20 --no-eval --out trials/policy.h5  # the shipped policy
 check 0 python -m twin.learn.synthetic runs/smoke_data --n 4 --ticks 40
 check 0 twin train --config training/smoke.toml --steps 2 --no-progress
 check 0 twin train --config smoke --steps 2 --no-progress --out runs/smoke2
@@ -57,7 +58,7 @@ check 0 twin eval --objects stuffed_apple --seeds 1 --ticks 5 --out ev --workers
 check 2 twin train --config training/vit_lstm.toml --steps 1  # data/real, data/sim: not here
 echo "== common mistakes"
 echo 'max_align_pull = 2' > typo.toml
-check 2 twin run --controller policy
+check 2 twin run --controller policy --checkpoint missing.pt
 check 2 twin run --controller replay
 check 2 twin run --backend real
 check 2 twin eval --seeds 0
