@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from twin.config import atomic_write_text, config_from_dict, config_to_dict
+from twin.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
 from twin.learn.model import ModelConfig, TactileModel
 from twin.learn.normalizer import Normalizer
 
@@ -113,21 +112,15 @@ def export_policy(checkpoint: str | os.PathLike, out_dir: str | os.PathLike,
     ``extra`` and the training config (config.toml beside the checkpoint, as text). Atomic per file.
     The result loads with :func:`load_trained` like any checkpoint (weights cast back to fp32)."""
     src = Path(checkpoint)
-    blob = read_checkpoint(src)
-    load_trained(src)  # the sidecars must match the weights before anything is written
+    model, _, blob = load_trained(src)  # the sidecars must match the weights before anything is written
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    half = {k: (v.half() if v.is_floating_point() else v) for k, v in blob["model"].items()}
-    model = TactileModel(load_model_config(src.parent))
-    model.load_state_dict(half)
-    model.half()
     extra = dict(blob.get("extra") or {})
-    save_checkpoint(out / POLICY_PT, model=model, step=int(blob["step"]), best_val=float(blob.get("best_val", "inf")),
+    save_checkpoint(out / POLICY_PT, model=model.half(), step=int(blob["step"]),
+                    best_val=float(blob.get("best_val", "inf")),
                     extra={**extra, "dtype": "float16", "exported_from": src.name})
     for name in (MODEL_JSON, NORMALIZER_JSON):
-        tmp = out / f".{name}.{os.getpid()}.tmp"
-        shutil.copyfile(src.parent / name, tmp)
-        os.replace(tmp, out / name)
+        atomic_write_bytes(out / name, (src.parent / name).read_bytes())
     cfg_path = src.parent / "config.toml"
     info = {**(card or {}), "step": int(blob["step"]), "source_checkpoint": src.name,
             "checkpoint_extra": {k: v for k, v in extra.items() if isinstance(v, (int, float, str, bool, dict, list))},
