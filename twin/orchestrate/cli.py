@@ -137,7 +137,8 @@ def _existing_file(path: Path | None, flag: str, what: str) -> None:
 
 
 def check_controller_args(args: argparse.Namespace, controller: str) -> None:
-    """The files a controller needs (``--checkpoint`` for policy), given and present, before anything runs."""
+    """The files a controller needs (``--checkpoint`` for policy), given and present, before anything runs;
+    a policy without ``--checkpoint`` gets the shipped one (``args.checkpoint`` is set to it)."""
     if controller == "policy" and args.checkpoint is None:
         from twin.assets import shipped_policy
 
