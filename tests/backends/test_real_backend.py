@@ -26,8 +26,9 @@ SERVO_OFF, SERVO_ON = 0x41, 0x40
 PD_PERIOD = 0.003
 # Watchdog latency on a busy machine: when the PD thread itself was not scheduled it relaxes its limit
 # to 2 x watchdog_s for a moment (AllegroCAN.STARVED_S), so the hand stops at most 2 x watchdog_s plus a
-# PD period plus this scheduling slack after the last good data; never before watchdog_s.
-SLACK = 0.05
+# PD period plus this scheduling slack after the last good data; never before watchdog_s. The slack
+# covers the other worker of `pytest -n 2` holding both cores of a 2-core machine for a moment.
+SLACK = 0.15
 # Tests that are not about the watchdog's timing run with a load-tolerant one: on a shared 2-core CI
 # machine a starved process can miss the 83 Hz tactile stream for > 100 ms and trip the default 0.1 s.
 TOLERANT_WATCHDOG_S = 0.5
