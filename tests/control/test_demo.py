@@ -345,3 +345,24 @@ def test_a_search_reruns_a_failed_scene_and_the_trial_file_lists_the_attempts(tm
     assert not meta.success["success"]
     with pytest.raises(ValueError, match="attempts"):
         run_sim_trial("corrugated_box", 90.0, 3, "hold", ticks=2, options={"attempts": 2})
+
+
+def test_recovery_noise_perturbs_the_command_sent_and_keeps_the_label(hand):
+    # noise on: the file keeps the unperturbed command as the label; sent - label is the smooth
+    # perturbation of the configured size, the same for the same seed; noise off: no label
+    noisy = {"demo": {"leader": {"noise_rad": 0.03, "noise_time_s": 0.5}}}
+    a = run_sim_trial("corrugated_box", 90.0, 7, "demo", ticks=120, evaluate=False, options=noisy)
+    b = run_sim_trial("corrugated_box", 90.0, 7, "demo", ticks=120, evaluate=False, options=noisy)
+    off = run_sim_trial("corrugated_box", 90.0, 7, "demo", ticks=120, evaluate=False)
+    assert off.leader_label_rad is None
+    np.testing.assert_array_equal(a.leader_rad, b.leader_rad)
+    np.testing.assert_array_equal(a.leader_label_rad, b.leader_label_rad)
+    d = (a.leader_rad - a.leader_label_rad).astype(np.float64)
+    inside = (a.leader_rad > hand.lower_rad + 1e-6) & (a.leader_rad < hand.upper_rad - 1e-6)
+    assert 0.015 < d[inside].std() < 0.045 and abs(d[inside].mean()) < 0.015
+    step = np.abs(np.diff(d, axis=0))[inside[1:] & inside[:-1]]
+    assert step.max() < 0.1 and step.mean() < 0.02  # correlated over 10 ticks, not white
+    # the hand was driven by the perturbed command: the runs differ from the noiseless one
+    assert np.abs(a.joint_pos_rad - off.joint_pos_rad).max() > 1e-3
+    with pytest.raises(ConfigError, match="noise_time_s"):
+        config_from_dict(DemoConfig, {"leader": {"noise_time_s": 0.0}})

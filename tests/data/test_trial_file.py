@@ -309,3 +309,15 @@ def test_missing_file_names_the_path_field(tmp_path: Path):
         read_info(tmp_path / "nope.h5")
     with pytest.raises(TrialError, match=r"no such trial file \(field 'path'"):
         read_trial(tmp_path)  # a directory
+
+
+def test_the_imitation_label_round_trips_and_defaults_to_the_command(tmp_path: Path):
+    src = synthetic_trial(30, seed=4)
+    assert src.leader_label_rad is None and src.leader_target_rad is src.leader_rad
+    src.leader_label_rad = src.leader_rad + np.float32(0.01)
+    t = read_trial(write_trial(src, tmp_path / "label.h5"))
+    np.testing.assert_array_equal(t.leader_label_rad, src.leader_label_rad)
+    np.testing.assert_array_equal(t.leader_target_rad, src.leader_label_rad)
+    src.leader_label_rad = src.leader_rad[:20]
+    with pytest.raises(TrialError, match="leader_label_rad"):
+        write_trial(src, tmp_path / "bad.h5")

@@ -133,3 +133,13 @@ def test_autocast_path_matches_fp32(hand):
     assert b.dtype == torch.float32 and abs(float(a.detach()) - float(b.detach())) < 1e-2 * float(a.detach())
     b.backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in m.parameters())
+
+
+def test_a_demonstration_with_a_label_trains_toward_the_label(hand):
+    from twin.data.synthetic import synthetic_trial
+    from twin.learn.data import sequence_from_trial
+
+    t = synthetic_trial(16, spec=hand, seed=3)
+    np.testing.assert_array_equal(sequence_from_trial(t, hand).leader, t.leader_rad)
+    t.leader_label_rad = t.leader_rad + np.float32(0.02)
+    np.testing.assert_array_equal(sequence_from_trial(t, hand).leader, t.leader_label_rad)

@@ -18,7 +18,9 @@ class Controller(Protocol):
 
     Two optional attributes end up in the trial file (``meta.extra``): ``config``, a dataclass of
     the controller's settings (``controller_config``), and ``log``, a list of its decisions as
-    ``(tick, phase, note)`` (``controller_log``).
+    ``(tick, phase, note)`` (``controller_log``). A third, ``label_rad``, read after each ``act``, is the
+    (16,) rad command the controller meant when it sent that one with noise added (a demonstrator
+    collecting recovery data); the trial keeps it as ``leader_label_rad``, the imitation target.
     """
 
     name: str

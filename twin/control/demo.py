@@ -52,6 +52,13 @@ each joint of the command moves at most ``leader.max_vel_rad_s`` (4 rad/s) and c
 most ``leader.max_acc_rad_s2`` (40 rad/s^2), braking to stop on its target. A plan's jumps (a pull's
 lead, the squeeze) become ramps of a few ticks that a model can learn to predict.
 
+Recovery demonstrations (``leader.noise_rad`` > 0, off by default): the command sent is the planned one
+plus a smooth random perturbation (Ornstein-Uhlenbeck, ``leader.noise_time_s``, drawn from the scene's
+seed), and ``label_rad`` keeps the unperturbed command, which the trial file stores as the imitation
+target. The hand drifts off the plan and the demonstrator, reading the true state, brings it back: a
+learner sees states off the demonstrated path and the command that recovers from them (noise
+injection against compounding error, as in DART).
+
 The settings are ``DemoConfig``, one table per phase or part: ``touch``, ``pull`` (one hooked pull, in the
 align and drag phases alike), ``align``, ``thumb`` (the backstop and the pinch's opposing digit), ``drag``,
 ``grasp``, ``soft`` and ``leader``.
@@ -88,6 +95,7 @@ class Phase(str, Enum):
 
 HOOK_FINGERS = ("index", "middle", "ring")  # the fingers that hook and pull; the thumb is the backstop
 TICK_S = 0.05  # the demonstrator's tick (20 Hz); its timings are counted in these
+NOISE_STREAM = 0x1EAD  # the leader perturbation's random stream, apart from the scene's own draws
 THUMB_IK_SEEDS = ((1.0, 0.6, 0.8, 0.8), (1.3, 0.3, 0.5, 0.5))  # swung-in thumb poses (rad) that seed its IK
 
 
@@ -289,11 +297,16 @@ class LeaderConfig:
     max_vel_rad_s: float = 4.0           # per joint (0 = unbounded); a human finger joint reaches ~5-10 rad/s at
                                          # most in a fast grasp, a glove operator dragging an object moves slower
     max_acc_rad_s2: float = 40.0         # per joint (0 = unbounded); full speed from rest in 0.1 s (2 ticks)
+    noise_rad: float = 0.0               # std per joint of a smooth perturbation added to the command sent
+                                         # (0 = off); the trial keeps the unperturbed command as the label
+    noise_time_s: float = 0.5            # correlation time of that perturbation (Ornstein-Uhlenbeck)
 
     def validate(self) -> None:
-        for name in ("max_vel_rad_s", "max_acc_rad_s2"):
+        for name in ("max_vel_rad_s", "max_acc_rad_s2", "noise_rad"):
             if not getattr(self, name) >= 0:  # NaN fails too
-                raise ValueError(f"{name} must be >= 0 (0 = unbounded)")
+                raise ValueError(f"{name} must be >= 0 (0 = unbounded / off)")
+        if not self.noise_time_s > 0:
+            raise ValueError(f"noise_time_s must be > 0, got {self.noise_time_s}")
 
 
 def _at_least_one(cfg: Any, names: tuple[str, ...]) -> None:
@@ -511,6 +524,17 @@ class ScriptedDemonstrator:
         self._rest_z: float | None = None  # object height (m) at the first observation, at rest on the table
         self._waited = 0  # ticks waited so far for the object to settle before the next drag-phase step
         self.leader.reset()
+        self.label_rad: np.ndarray | None = None  # (16,) rad: the unperturbed command of the last tick
+        self._noise = np.zeros(16)
+        seed = int(self.info.get("seed", 0) or 0)
+        self._noise_rng = np.random.default_rng([NOISE_STREAM, seed if seed >= 0 else 0])
+
+    def _perturb(self, cmd: np.ndarray) -> np.ndarray:
+        """``cmd`` (16,) rad with this tick's perturbation added (``leader.noise_rad``), inside the limits."""
+        c = self.config.leader
+        a = math.exp(-TICK_S / c.noise_time_s)
+        self._noise = a * self._noise + math.sqrt(1.0 - a * a) * c.noise_rad * self._noise_rng.standard_normal(16)
+        return self.spec.clip_joints(cmd + self._noise)
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.privileged is None:
@@ -530,6 +554,9 @@ class ScriptedDemonstrator:
             cmd = target + ramp * seg.squeeze * (self.config.soft.grasp_scale if self.soft else 1.0)
         cmd = self.leader.step(self.spec.clip_joints(cmd), q)
         self.tick += 1
+        if self.config.leader.noise_rad > 0:
+            self.label_rad = cmd
+            return self._perturb(cmd)
         return cmd
 
     # ------------------------------------------------------------------ scene

@@ -27,6 +27,7 @@ class EpisodeRecorder:
     q: list[np.ndarray] = field(default_factory=list)
     dq: list[np.ndarray] = field(default_factory=list)
     leader: list[np.ndarray] = field(default_factory=list)
+    label: list[np.ndarray] = field(default_factory=list)  # the controller's intended command, where it has one
     tactile: list[np.ndarray] = field(default_factory=list)
     object_pose: list[np.ndarray] = field(default_factory=list)
     table_pos: list[np.ndarray] = field(default_factory=list)
@@ -34,8 +35,13 @@ class EpisodeRecorder:
     contact_rows: list[tuple] = field(default_factory=list)
     link_names: dict[str, int] = field(default_factory=dict)
 
-    def add(self, obs: Observation, leader_rad: np.ndarray, wall_s: float) -> None:
+    def add(self, obs: Observation, leader_rad: np.ndarray, wall_s: float,
+            label_rad: np.ndarray | None = None) -> None:
+        """One tick: the observation, the (16,) rad command sent and, for a controller that sends its
+        intended command with noise added (``label_rad`` attribute), the (16,) rad intended command."""
         tick = len(self.time_s)
+        if label_rad is not None:
+            self.label.append(np.asarray(label_rad, dtype=np.float64).reshape(16))
         self.time_s.append(obs.time_s)
         self.wall_time_s.append(wall_s)
         self.q.append(obs.joint_pos_rad)
@@ -71,6 +77,7 @@ class EpisodeRecorder:
             joint_vel_rad_s=np.stack(self.dq).astype(np.float32), leader_rad=np.stack(self.leader).astype(np.float32),
             tactile_counts=np.stack(self.tactile).astype(np.uint16), meta=meta, sim=sim,
             wall_time_s=np.asarray(self.wall_time_s, np.float64),
+            leader_label_rad=np.stack(self.label).astype(np.float32) if self.label and len(self.label) == T else None,
         )
 
 
@@ -108,7 +115,7 @@ def run_episode(backend: HandBackend, controller: Controller, n_ticks: int | Non
             leader = np.asarray(controller.act(obs), dtype=np.float64).reshape(16)
             if not np.isfinite(leader).all():
                 raise ValueError(f"controller {controller.name!r} returned a non-finite command at tick {tick}")
-            rec.add(obs, leader, start - t0)
+            rec.add(obs, leader, start - t0, getattr(controller, "label_rad", None))
             if on_tick is not None:
                 on_tick(tick, obs, leader)
             backend.command(leader)

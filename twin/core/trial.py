@@ -7,6 +7,9 @@ Layout (schema ``twin.trial`` version 1), T = ticks at the control rate (20 Hz):
     /joint_pos_rad      (T, 16)     float32  follower joint angles
     /joint_vel_rad_s    (T, 16)     float32  follower joint velocities
     /leader_rad         (T, 16)     float32  leader joint targets (the command of that tick)
+    /leader_label_rad   (T, 16)     float32  optional: the command the demonstrator meant, where noise was
+                                             added to the one it sent (the imitation target; see
+                                             ``Trial.leader_target_rad``)
     /tactile_counts     (T, 368, 3) uint16   raw uSkin counts, xela_server order (gzip)
     /sim/object_pose    (T, 7)      float64  object position m + quaternion xyzw (sim only)
     /sim/table_pos_m    (T, 3)      float32  table top centre (sim only)
@@ -122,10 +125,17 @@ class Trial:
     sim: SimState | None = None
     wall_time_s: np.ndarray | None = None
     path: Path | None = None  # where it was read from
+    leader_label_rad: np.ndarray | None = None  # (T, 16) rad: the intended command, where noise was sent
 
     @property
     def n_ticks(self) -> int:
         return int(len(self.time_s))
+
+    @property
+    def leader_target_rad(self) -> np.ndarray:
+        """(T, 16) rad: the command a learner imitates, ``leader_label_rad`` where the trial has it (a
+        demonstration whose sent command carried injected noise), else the command sent."""
+        return self.leader_rad if self.leader_label_rad is None else self.leader_label_rad
 
     def validate(self, source: str = "trial") -> None:
         """Raise TrialError naming ``source`` and the field on any shape/dtype/value problem."""
@@ -136,6 +146,8 @@ class Trial:
         _check(source, "tactile_counts", self.tactile_counts, (T, N_TAXELS, 3), integer=True)
         if self.wall_time_s is not None:
             _check(source, "wall_time_s", self.wall_time_s, (T,))
+        if self.leader_label_rad is not None:
+            _check(source, "leader_label_rad", self.leader_label_rad, (T, N_JOINTS))
         if self.meta.domain not in ("sim", "real"):
             raise TrialError(f"{source}: attribute 'domain' must be 'sim' or 'real', got {self.meta.domain!r}")
         if self.sim is not None:
@@ -227,6 +239,8 @@ def write_trial(trial: Trial, path: str | os.PathLike, *, compression: int = 4) 
                 f.create_dataset("wall_time_s", data=np.asarray(trial.wall_time_s, np.float64), **ck)
             for name in ("joint_pos_rad", "joint_vel_rad_s", "leader_rad"):
                 f.create_dataset(name, data=np.asarray(getattr(trial, name), np.float32), **ck)
+            if trial.leader_label_rad is not None:
+                f.create_dataset("leader_label_rad", data=np.asarray(trial.leader_label_rad, np.float32), **ck)
             f.create_dataset("tactile_counts", data=np.asarray(trial.tactile_counts, np.uint16),
                              chunks=(max(1, min(T, 128)), N_TAXELS, 3), **gz)
             if trial.sim is not None:
@@ -372,6 +386,7 @@ _DATASETS: dict[str, tuple[tuple | None, str]] = {
     "joint_pos_rad": ((N_JOINTS,), "f"),
     "joint_vel_rad_s": ((N_JOINTS,), "f"),
     "leader_rad": ((N_JOINTS,), "f"),
+    "leader_label_rad": ((N_JOINTS,), "f"),
     "tactile_counts": ((N_TAXELS, 3), "u"),
     "sim/object_pose": ((7,), "f"),
     "sim/table_pos_m": ((3,), "f"),
@@ -585,8 +600,9 @@ def _check_layout(f, attrs: dict, src: str) -> tuple[int, bool]:
         raise TrialError(f"{src}: field 'time_s' has {T} ticks but attribute 'n_ticks' says {int(n_attr)}")
     for name in _REQUIRED[1:]:
         _dataset(f, name, src, T)
-    if "wall_time_s" in f:
-        _dataset(f, "wall_time_s", src, T)
+    for name in ("wall_time_s", "leader_label_rad"):
+        if name in f:
+            _dataset(f, name, src, T)
     has_sim = "sim" in f
     if has_sim:
         for name in ("sim/object_pose", "sim/table_pos_m"):
@@ -684,6 +700,7 @@ def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool =
             joint_vel_rad_s=_read(f, "joint_vel_rad_s", src), leader_rad=_read(f, "leader_rad", src),
             tactile_counts=_read(f, "tactile_counts", src), meta=meta, sim=sim,
             wall_time_s=_read(f, "wall_time_s", src) if "wall_time_s" in f else None, path=path,
+            leader_label_rad=_read(f, "leader_label_rad", src) if "leader_label_rad" in f else None,
         )
     trial.validate(src)
     return trial

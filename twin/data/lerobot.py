@@ -20,7 +20,8 @@ Frame columns (features):
                                           xela_server order (= trial (T, 368, 3) flattened) -- default;
                          (912,)  float32  or, with tactile="tokens", the paper's 19x48 token vector
                                           (dead modules zeroed), see ``HandSpec.token_flat``
-    action               (16,)   float32  leader joint targets, rad (the command of that tick)
+    action               (16,)   float32  leader joint targets, rad (the command of that tick; where the
+                                          demonstrator sent it with noise, the command it meant)
     domain               (1,)    int64    0 = sim, 1 = real (per frame; also per episode as a string)
     timestamp            (1,)    float32  frame_index / fps, s (the trial's own time_s stays in the trial)
     frame_index, episode_index, index, task_index   (1,) int64
@@ -115,7 +116,7 @@ def _episode_columns(trial: Trial, ep: int, start: int, task_index: int, fps: fl
     return {
         "observation.state": np.asarray(trial.joint_pos_rad, np.float32),
         "observation.tactile": tac,
-        "action": np.asarray(trial.leader_rad, np.float32),
+        "action": np.asarray(trial.leader_target_rad, np.float32),
         "domain": np.full(T, DOMAIN_CODES[trial.meta.domain], np.int64),
         "timestamp": (fi / fps).astype(np.float32),
         "frame_index": fi,

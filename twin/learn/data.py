@@ -120,7 +120,8 @@ class MixingSampler:
 
 @dataclass
 class TrialSequence:
-    """One trial in memory, physical units: joint/leader (T, 16) rad float32, tactile (T, 912) counts float32."""
+    """One trial in memory, physical units: joint/leader (T, 16) rad float32, tactile (T, 912) counts float32.
+    ``leader`` is the imitation target, ``Trial.leader_target_rad`` (the label of a noise-injected demonstration)."""
 
     joint: np.ndarray
     leader: np.ndarray
@@ -142,9 +143,9 @@ def sequence_from_trial(trial: Trial, spec, max_ticks: int = 0, source: int = -1
     if T < 2:
         raise ValueError(f"{trial.path}: field 'time_s': a training trial needs >= 2 ticks, got {T}")
     tac = spec.token_flat(np.asarray(trial.tactile_counts[:T])).astype(np.float32)
-    return TrialSequence(np.asarray(trial.joint_pos_rad[:T], np.float32), np.asarray(trial.leader_rad[:T], np.float32),
-                     tac, trial.meta.domain, trial.meta.object, float(trial.meta.orientation_deg),
-                     str(trial.path or ""), source)
+    leader = np.asarray(trial.leader_target_rad[:T], np.float32)
+    return TrialSequence(np.asarray(trial.joint_pos_rad[:T], np.float32), leader, tac, trial.meta.domain,
+                         trial.meta.object, float(trial.meta.orientation_deg), str(trial.path or ""), source)
 
 
 @dataclass
