@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
-#   bash tools/policy_experiment.sh [collect|train|export|tables|all]   (default: all)
+#   bash tools/policy_experiment.sh [collect|collect-recovery|train|ablations|export|tables|all]   (default: all)
 # Seeds: training scenes from 2000, validation scenes 1000-1007 (training/sim_demo_vit_lstm.toml),
 # reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
 set -euo pipefail
@@ -9,8 +9,8 @@ step=${1:-all}
 W=${WORKERS:-2}
 TRAIN_SEEDS=$(seq 2000 2011)
 REPORT_SEED=${REPORT_SEED:-5000}
-CONFIG=${CONFIG:-training/sim_demo_vit_lstm.toml}   # the shipped recipe (Table I); ..._residual.toml: residual heads
-UNTIL=${UNTIL:-350}   # the shipped weights: step 350 of the config's 1000-step schedule (residual: 600)
+CONFIG=${CONFIG:-training/sim_recovery_vit_lstm.toml}   # the shipped recipe (Table I)
+UNTIL=${UNTIL:-1200}  # the last step of the schedule (a smaller number stops a chunk there; rerun to continue)
 RUN=runs/$(basename "$CONFIG" .toml)
 
 if [[ $step == collect || $step == all ]]; then
@@ -27,22 +27,45 @@ if [[ $step == collect || $step == all ]]; then
   twin collect --out data/sim_demo/short --objects sponge stuffed_apple --orientations 90 \
     --seed-list $(seq 2000 2004) --workers "$W"
 fi
+if [[ $step == collect-recovery || $step == all ]]; then
+  # Recovery demonstrations: the same demonstrator, its commands sent with a smooth 0.03 rad perturbation
+  # (training/demo_recovery.toml); each file keeps the unperturbed command as the imitation target.
+  R=data/sim_recovery
+  C=(--demo-config training/demo_recovery.toml --workers "$W")
+  twin collect --out $R/long --objects corrugated_box --orientations 45 90 135 --seed-list $(seq 2000 2039) \
+    --option attempts=3 "${C[@]}"
+  twin collect --out $R/short --objects stuffed_apple sponge --orientations 90 --seed-list $(seq 2000 2014) "${C[@]}"
+  twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2000 2014) \
+    --option attempts=3 "${C[@]}"
+fi
+train() {  # train CONFIG [UNTIL]: one run, resumed where it stopped
+  local run=runs/$(basename "$1" .toml) resume=()
+  [[ -f $run/last.pt ]] && resume=(--resume)
+  twin train --config "$1" --until "${2:-1200}" "${resume[@]}"
+  twin analyze --curves "$run" --out "$run/report"
+}
 if [[ $step == train || $step == all ]]; then
-  resume=(); [[ -f $RUN/last.pt ]] && resume=(--resume)
-  twin train --config "$CONFIG" --until "$UNTIL" "${resume[@]}"
-  twin analyze --curves "$RUN" --out "$RUN/report"
+  train "$CONFIG" "$UNTIL"
+fi
+if [[ $step == ablations || $step == all ]]; then
+  train training/sim_recovery_lstm_only.toml
+  train training/sim_recovery_vit_only.toml
 fi
 if [[ $step == export || $step == all ]]; then
-  twin export-policy "$RUN/last.pt" --out policies/vit_lstm_sim \
-    --card data="data/sim_demo (tools/policy_experiment.sh collect)" --card config="$CONFIG"
+  twin export-policy "$RUN/best.pt" --out policies/vit_lstm_sim \
+    --card data="data/sim_demo + data/sim_recovery (tools/policy_experiment.sh collect collect-recovery)" --card config="$CONFIG"
 fi
 if [[ $step == tables || $step == all ]]; then
   P=policies/vit_lstm_sim/policy.pt
   twin eval --table II --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table2_vit_lstm
+  for k in lstm_only vit_only; do
+    twin eval --table II --controller policy --checkpoint runs/sim_recovery_$k/best.pt --first-seed "$REPORT_SEED" \
+      --workers "$W" --out runs/table2_$k
+  done
   twin eval --table II --controller demo --first-seed "$REPORT_SEED" --workers "$W" --out runs/table2_demo
   twin eval --table III --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table3_vit_lstm
   twin eval --table IV --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table4_vit_lstm
   twin eval --table IV --controller replay --replay-from data/sim_demo --first-seed "$REPORT_SEED" --workers "$W" --out runs/table4_replay
   twin eval --table V --controller policy --checkpoint $P --first-seed "$REPORT_SEED" --workers "$W" --out runs/table5_vit_lstm
-  twin analyze --checkpoint $P data/sim_demo/long --out runs/analysis_vit_lstm
+  twin analyze --checkpoint $P data/sim_recovery/long --out runs/analysis_vit_lstm
 fi

@@ -143,3 +143,18 @@ def test_a_demonstration_with_a_label_trains_toward_the_label(hand):
     np.testing.assert_array_equal(sequence_from_trial(t, hand).leader, t.leader_rad)
     t.leader_label_rad = t.leader_rad + np.float32(0.02)
     np.testing.assert_array_equal(sequence_from_trial(t, hand).leader, t.leader_label_rad)
+
+
+def test_every_shipped_experiment_config_loads():
+    from twin.config import load_config
+    from twin.control.demo import DemoConfig
+    from twin.learn.train import load_train_config
+
+    demo = load_config(DemoConfig, TRAINING / "demo_recovery.toml")  # the demonstrator settings of a dataset
+    assert demo.leader.noise_rad > 0
+    kinds = {}
+    for f in sorted(TRAINING.glob("*.toml")):
+        if f.name != "demo_recovery.toml":
+            kinds[f.stem] = load_train_config(f).model.kind
+    assert {kinds[f"sim_recovery_{k}"] for k in ("vit_lstm", "lstm_only", "vit_only")} == {"vit_lstm", "lstm_only",
+                                                                                          "vit_only"}
