@@ -2,12 +2,11 @@
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
 #   bash tools/policy_experiment.sh [collect|collect-recovery|train|ablations|export|tables|all]   (default: all)
-# Seeds: training scenes from 2000, validation scenes 1000-1007 (training/sim_demo_vit_lstm.toml),
+# Seeds: training scenes from 2000, validation scenes 1000-1015 (the training configs' eval_scenes),
 # reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
 set -euo pipefail
 step=${1:-all}
 W=${WORKERS:-2}
-TRAIN_SEEDS=$(seq 2000 2011)
 REPORT_SEED=${REPORT_SEED:-5000}
 CONFIG=${CONFIG:-training/sim_recovery_vit_lstm.toml}   # the shipped recipe (Table I)
 UNTIL=${UNTIL:-1200}  # the last step of the schedule (a smaller number stops a chunk there; rerun to continue)
@@ -38,10 +37,11 @@ if [[ $step == collect-recovery || $step == all ]]; then
   twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2000 2014) \
     --option attempts=3 "${C[@]}"
 fi
-train() {  # train CONFIG [UNTIL]: one run, resumed where it stopped
-  local run=runs/$(basename "$1" .toml) resume=()
-  [[ -f $run/last.pt ]] && resume=(--resume)
-  twin train --config "$1" --until "${2:-1200}" "${resume[@]}"
+train() {  # train CONFIG [UNTIL]: one run, resumed where it stopped (default: the whole schedule)
+  local run=runs/$(basename "$1" .toml) opts=()
+  [[ -f $run/last.pt ]] && opts=(--resume)
+  [[ -n ${2:-} ]] && opts+=(--until "$2")
+  twin train --config "$1" "${opts[@]}"
   twin analyze --curves "$run" --out "$run/report"
 }
 if [[ $step == train || $step == all ]]; then

@@ -393,6 +393,7 @@ _DATASETS: dict[str, tuple[tuple | None, str]] = {
     "sim/object_nodes_m": (None, "f"),
 }
 _REQUIRED = ("time_s", "joint_pos_rad", "joint_vel_rad_s", "leader_rad", "tactile_counts")
+_OPTIONAL = ("wall_time_s", "leader_label_rad")  # per-tick datasets a file may leave out (None when read)
 # attributes every schema-1 file carries (write_trial writes them all)
 _REQUIRED_ATTRS = ("domain", "object", "orientation_deg", "seed", "controller", "control_hz")
 
@@ -600,7 +601,7 @@ def _check_layout(f, attrs: dict, src: str) -> tuple[int, bool]:
         raise TrialError(f"{src}: field 'time_s' has {T} ticks but attribute 'n_ticks' says {int(n_attr)}")
     for name in _REQUIRED[1:]:
         _dataset(f, name, src, T)
-    for name in ("wall_time_s", "leader_label_rad"):
+    for name in _OPTIONAL:
         if name in f:
             _dataset(f, name, src, T)
     has_sim = "sim" in f
@@ -698,9 +699,8 @@ def read_trial(path: str | os.PathLike, *, load_sim: bool = True, verify: bool =
         trial = Trial(
             time_s=_read(f, "time_s", src), joint_pos_rad=_read(f, "joint_pos_rad", src),
             joint_vel_rad_s=_read(f, "joint_vel_rad_s", src), leader_rad=_read(f, "leader_rad", src),
-            tactile_counts=_read(f, "tactile_counts", src), meta=meta, sim=sim,
-            wall_time_s=_read(f, "wall_time_s", src) if "wall_time_s" in f else None, path=path,
-            leader_label_rad=_read(f, "leader_label_rad", src) if "leader_label_rad" in f else None,
+            tactile_counts=_read(f, "tactile_counts", src), meta=meta, sim=sim, path=path,
+            **{name: _read(f, name, src) if name in f else None for name in _OPTIONAL},
         )
     trial.validate(src)
     return trial
