@@ -27,9 +27,9 @@ TOOLS = Path(__file__).resolve().parents[1] / "tools"
 PLATFORM = ("2.4.6", "3.2.7", "x86_64", "3.11")
 CASES = {
     "corrugated_box": (["--ticks", "200"],
-                       "63b120fe256c1e434985193807757a8464085d8efc90f0be65c1ff976a067b6a"),
+                       "5c23b7a0d377634265ac62e069bd89687db07f1ef4adcdc2d781b38c4349e73e"),
     "sponge": (["--ticks", "100", "--no-eval"],
-               "2a3f120e29ab57d45fabf434bf1982916ab86b9ee5dbfe39b699688a43f9c38a"),
+               "b47763148dacae470a2c6a115727c4b319a36cc97bb485976a6aa7913c77776c"),
 }
 
 

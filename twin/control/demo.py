@@ -23,8 +23,9 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    while the thumb pushes the near end out, so the object turns about the fence point; the pulls
    after it shorten with the remaining error (``align.fine_pull_deg``). An alignment pull for which no finger
    reaches behind the far face at ``pull.hook_height_m`` hooks higher (``pull.high_hook_m``), which reaches further.
-3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop (a thumb
-   that waited behind the near end first moves to the object's centre line); index + middle + ring
+3. ``drag``   - once aligned, the thumb is lowered just behind the near face as a backstop, or nearer the
+   wrist if the object lies further out (``thumb.backstop_max_x_m``: pinched further out, it slips out of
+   the fingertips; a thumb that waited behind the near end first moves to the object's centre line); index + middle + ring
    hook the far face together and pull the object onto it (``drag.pulls`` at most; none if it is
    already there; the final, hooking one starts by ``grasp.deadline_tick``); the three tips form a
    straight edge that squares the face. A soft object is first left to come to rest: released, it
@@ -34,8 +35,10 @@ Phases (20 Hz ticks; the whole trial is 630 ticks = 31.5 s):
    face, and both get a leader overshoot past the faces (the PD law turns it into squeeze force),
    held to the end of the trial. On a long object the finger squeezes are scaled so that their
    pull acts on the thumb's line (an off-centre pinch is a couple that turns the object), and they
-   also lift (its overhang would sag); a short object is squeezed level (with the lift the tips ride
-   up over its top and tilt it up over the thumb).
+   also lift (its overhang would sag); on a rigid one the thumb lifts too, so the pinch raises the
+   object into the fingers before the table leaves (pinched level, a box swung out about the pinch
+   axis). A short object is squeezed level (with the lift the tips ride up over its top and tilt it
+   up over the thumb).
 
 The thumb hangs below the palm: swung in high, its distal link passes ~3 cm below its tip, over
 the top of a tall object. So behind a near end, for tall objects and when it moves to the centre
@@ -205,6 +208,9 @@ class ThumbConfig:
     contact_m: float = 0.004             # a drag pull brings the near face this far past the free gap
     min_x_m: float = -0.015              # the tip reaches the lawn between these (world x)
     max_x_m: float = 0.015
+    backstop_max_x_m: float = -0.005     # the backstop waits at most this far out (world x), so the drag brings
+                                         # the object to ~4 cm from the palm centre, where the pinch holds it
+                                         # (box at 45°, tuning seeds: backstop at 0.015, the pinch held 2 of 10)
     above_m: float = 0.045               # approach height above the waiting point
     via_m: tuple[float, float, float] = (-0.03, 0.09, 0.085)  # high point it swings in through (world)
     entry_low: bool = True               # behind the near end (yaw > 90°) or for a tall object it comes in low
@@ -219,6 +225,9 @@ class ThumbConfig:
 
     def validate(self) -> None:
         _at_least_one(self, ("above_ticks", "lower_ticks"))
+        if not self.min_x_m <= self.backstop_max_x_m <= self.max_x_m:
+            raise ValueError(f"backstop_max_x_m must lie in [min_x_m, max_x_m] = [{self.min_x_m}, {self.max_x_m}], "
+                             f"got {self.backstop_max_x_m}")
 
 
 @dataclass
@@ -253,7 +262,9 @@ class GraspConfig:
     deadline_tick: int = 470             # the final (hooking) drag pull starts at the latest here
     squeeze_ticks: int = 10              # the squeeze ramps in over this
     finger_squeeze_m: float = 0.03       # leader overshoot of each hooked tip toward the palm (-x)
-    finger_lift_m: float = 0.01          # ... and up, on a long object (its overhang would sag)
+    finger_lift_m: float = 0.02          # ... and up, on a long rigid object (its overhang would sag)
+    soft_finger_lift_m: float = 0.01     # ... on a long soft one, whose pinch gets no thumb lift (lifted more, the tips
+                                         # ride up over the yielding bag's top)
     short_finger_lift_m: float = 0.0     # ... on a short object (level: lifted tips ride up over a low object's
                                          # top and tilt it up over the thumb)
     off_centre_squeeze_m: float = 0.04   # finger overshoot for a soft long object pinched off its centre (its
@@ -261,13 +272,17 @@ class GraspConfig:
     balance: bool = True                 # long objects: scale the finger squeezes so they pull on the thumb's line
     boost_max: float = 1.5               # ... a balancing finger squeezes up to this much more
     thumb_squeeze_m: float = 0.04        # leader overshoot of the thumb tip into the near face (+x)
+    thumb_lift_m: float = 0.02           # ... and up, on a long rigid object: with the fingers' lift the pinch raises
+                                         # it into the fingers before the table leaves (level, a box pinched by
+                                         # fingertips on its far top edge swung out about the pinch axis)
 
     def validate(self) -> None:
         _at_least_one(self, ("squeeze_ticks",))
         if self.off_centre_squeeze_m < 0 or self.off_centre_m < 0:
             raise ValueError("off_centre_squeeze_m and off_centre_m must be >= 0")
-        if self.finger_lift_m < 0 or self.short_finger_lift_m < 0:
-            raise ValueError("finger_lift_m and short_finger_lift_m must be >= 0")
+        for name in ("finger_lift_m", "soft_finger_lift_m", "short_finger_lift_m", "thumb_lift_m"):
+            if not getattr(self, name) >= 0:  # NaN fails too
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -1111,14 +1126,14 @@ class ScriptedDemonstrator:
                 continue
             for h in c.thumb.heights_m:
                 h = self._pull_height(h)
-                p = np.array([min(near - c.thumb.gap_m, c.thumb.max_x_m), y, self.table_z + h])
+                p = np.array([min(near - c.thumb.gap_m, c.thumb.backstop_max_x_m), y, self.table_z + h])
                 _, res = self.ik("thumb", p, q)
                 if res <= c.pull.max_reach_error_m:
                     return p, near, res
         y = float(np.clip(y0, *c.thumb.y_range_m))
         near = self.near_face_x(y)
         near = float(self._footprint()[:, 0].min()) if near is None else near
-        x = float(np.clip(near - c.thumb.gap_m, c.thumb.min_x_m, c.thumb.max_x_m))
+        x = float(np.clip(near - c.thumb.gap_m, c.thumb.min_x_m, c.thumb.backstop_max_x_m))
         p = np.array([x, y, self.table_z + self._pull_height(c.thumb.heights_m[0])])
         _, res = self.ik("thumb", p, q)
         return p, near, res
@@ -1233,14 +1248,16 @@ class ScriptedDemonstrator:
         w = self._squeeze_weights(q)
         off = abs(float(self.obj_pose[1]) - float(self._stop[1])) if self._stop is not None else 0.0
         squeeze_m = c.grasp.off_centre_squeeze_m if self.soft and self.long and off > c.grasp.off_centre_m else c.grasp.finger_squeeze_m
-        lift_m = c.grasp.finger_lift_m if self.long else c.grasp.short_finger_lift_m
+        lift_m = ((c.grasp.soft_finger_lift_m if self.soft else c.grasp.finger_lift_m) if self.long
+                  else c.grasp.short_finger_lift_m)
         for f in HOOK_FINGERS:  # overshoot of each hooked tip toward the palm (and up, on a long object)
             tip = self.tip_world(q, f)
             qf, _ = self.ik(f, tip + w[f] * np.array([-squeeze_m, 0.0, lift_m]), q)
             idx = list(FINGER_JOINTS[f])
             sq[idx] = qf[idx] - q[idx]
         if self._stop is not None:
-            q_in, _ = self.ik("thumb", self._stop + np.array([c.grasp.thumb_squeeze_m, 0.0, 0.0]), q)
+            thumb_lift = c.grasp.thumb_lift_m if self.long and not self.soft else 0.0
+            q_in, _ = self.ik("thumb", self._stop + np.array([c.grasp.thumb_squeeze_m, 0.0, thumb_lift]), q)
             sq[12:16] = q_in[12:16] - q[12:16]
         self._note(t, f"pinch at yaw {self.yaw:.1f}°, object ({self.obj_pose[0]:.3f}, {self.obj_pose[1]:.3f}) m, "
                       f"{off:.3f} m off the thumb's line, finger overshoot {1e3 * squeeze_m:.0f} mm, squeeze "
