@@ -28,13 +28,14 @@ if [[ $step == collect || $step == all ]]; then
 fi
 if [[ $step == collect-recovery || $step == all ]]; then
   # Recovery demonstrations: the same demonstrator, its commands sent with a smooth 0.03 rad perturbation
-  # (training/demo_recovery.toml); each file keeps the unperturbed command as the imitation target.
+  # (training/demo_recovery.toml); each file keeps the unperturbed command as the imitation target. Fewer
+  # bag scenes, as above.
   R=data/sim_recovery
   C=(--demo-config training/demo_recovery.toml --workers "$W")
   twin collect --out $R/long --objects corrugated_box --orientations 45 90 135 --seed-list $(seq 2000 2039) \
     --option attempts=3 "${C[@]}"
   twin collect --out $R/short --objects stuffed_apple sponge --orientations 90 --seed-list $(seq 2000 2014) "${C[@]}"
-  twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2000 2014) \
+  twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2000 2007) \
     --option attempts=3 "${C[@]}"
 fi
 train() {  # train CONFIG [UNTIL]: one run, resumed where it stopped (default: the whole schedule)
