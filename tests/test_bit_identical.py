@@ -29,7 +29,7 @@ CASES = {
     "corrugated_box": (["--ticks", "200"],
                        "5c23b7a0d377634265ac62e069bd89687db07f1ef4adcdc2d781b38c4349e73e"),
     "sponge": (["--ticks", "100", "--no-eval"],
-               "b47763148dacae470a2c6a115727c4b319a36cc97bb485976a6aa7913c77776c"),
+               "efe65845603b7417ef7c590a721f4a67cc6069efbad5ae8e1d170ab6538f7025"),
 }
 
 

@@ -18,8 +18,9 @@ def push(scene, body: int, force_fn, steps: int, every=None) -> None:
             every(i)
 
 
-def ref(body: int, friction: float = 0.8, soft: bool = False, k: float = float("inf")) -> BodyRef:
-    return BodyRef(body, soft, k, friction)
+def ref(body: int, friction: float = 0.8) -> BodyRef:
+    """A rigid body's BodyRef."""
+    return BodyRef(body, False, friction)
 
 
 # Reference Winkler skin (scalar; the field solves all segments at once and is checked against it)
@@ -47,13 +48,13 @@ def winkler_loads(gaps: np.ndarray, force: float, k: float) -> np.ndarray:
 def pressed_sponge(scene, vtk_dir, module: str = "10", young_Pa: float = 1000.0, start_m: float = 0.015):
     """A 12 x 25 x 25 mm sponge above ``module`` whose far face is anchored to a pusher held by a fixed
     constraint at ``start_m`` along the module normal (move it with ``p.changeConstraint``).
-    Returns (sponge, constraint, start (3,) m, module normal (3,))."""
+    Returns (the sponge's BodyRef, constraint, start (3,) m, module normal (3,))."""
     from twin.tactile.scenes import make_sponge, module_frame, write_box_vtk
 
     cid = scene.client_id
     c, n, _, _ = module_frame(scene, module)
     vtk = write_box_vtk(vtk_dir / "sponge.vtk", (0.012, 0.025, 0.025), (3, 5, 5))
-    sp = make_sponge(cid, vtk, c + n * 0.007, young_Pa=young_Pa)
+    sp, model = make_sponge(cid, vtk, c + n * 0.007, young_Pa=young_Pa)
     nodes = np.array(p.getMeshData(sp, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
     far = np.flatnonzero((nodes - c) @ n > ((nodes - c) @ n).max() - 1e-4)
     col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.001, 0.013, 0.013], physicsClientId=cid)
@@ -62,4 +63,4 @@ def pressed_sponge(scene, vtk_dir, module: str = "10", young_Pa: float = 1000.0,
     cst = p.createConstraint(pusher, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], list(start), physicsClientId=cid)
     for k in far:
         p.createSoftBodyAnchor(sp, int(k), pusher, -1, physicsClientId=cid)
-    return sp, cst, start, n
+    return BodyRef(sp, True, 0.8, model), cst, start, n

@@ -222,7 +222,7 @@ def test_the_reference_path_can_be_selected():
 def test_warm_up_compiles_every_kernel():
     assert kernels.warm_up() >= 0.0
     for fn in (kernels.rigid_field, kernels.transduce_sample, kernels.rigid_sample, kernels.predict_block,
-               kernels.taxel_poses, kernels.soft_indent):
+               kernels.taxel_poses):
         assert fn.signatures, fn
 
 
@@ -243,20 +243,17 @@ def test_with_calibration_rebuilds_the_kernel_maps():
 
 
 def test_compiled_soft_field_equals_reference(hand, tmp_path):
-    """A sponge pressed onto a module (taxel poses, the indentation from the deformed mesh, the skin
-    spread and the soft stick-slip): compiled and reference fields agree sample by sample."""
-    from twin.tactile.field import BodyRef
+    """A sponge pressed onto a module (compiled taxel poses, the soft contact forces and their patches):
+    compiled and reference fields agree sample by sample."""
     from twin.tactile.scenes import make_hand_scene
 
     sc = make_hand_scene(hand, deformable=True, timestep_s=0.004)
     cid = sc.client_id
     sp, cst, start, n = pressed_sponge(sc, tmp_path, MODULE, start_m=0.0145)
     fast, slow = _pair(sc, hand)
-    for f in (fast, slow):
-        f.capture_soft_rest(sp)
     for a, b in zip(fast.taxel_world(), slow.taxel_world()):
         np.testing.assert_allclose(a, b, atol=1e-12)
-    bodies = [BodyRef(sp, True, 300.0, 0.8)]
+    bodies = [sp]
     loaded = 0
     for k in range(14):
         p.changeConstraint(cst, list(start - n * k * 0.0002), maxForce=100, physicsClientId=cid)

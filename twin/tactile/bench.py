@@ -59,7 +59,7 @@ def _rigid(spec, n_phys: int, n_emu: int) -> dict:
     only_collide_with(sc, s, ["link_1.0"])
     field = ContactField(cid, sc.hand_id, sc.link_index, spec)
     tr = load_transducer(spec=spec, seed=0)
-    bodies = [BodyRef(s, False, float("inf"), 0.8)]
+    bodies = [BodyRef(s, False, 0.8)]
 
     def tick():
         for _ in range(SUBSTEPS):
@@ -77,15 +77,14 @@ def _soft(spec, n_phys: int, n_emu: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         vtk = write_box_vtk(Path(d) / "sponge.vtk", (0.012, 0.025, 0.025), (3, 5, 5))
         with redirect_fd(1, os.devnull):  # loadSoftBody prints mesh statistics from C
-            sp = make_sponge(cid, vtk, c + nrm * 0.0058, young_Pa=1000.0)
+            sp, model = make_sponge(cid, vtk, c + nrm * 0.0058, young_Pa=1000.0)
     nodes = np.array(p.getMeshData(sp, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
     far = np.flatnonzero((nodes - c) @ nrm > ((nodes - c) @ nrm).max() - 1e-4)
     for k in far:
         p.createSoftBodyAnchor(sp, int(k), -1, -1, physicsClientId=cid)
     field = ContactField(cid, sc.hand_id, sc.link_index, spec)
-    field.capture_soft_rest(sp)
     tr = load_transducer(spec=spec, seed=0)
-    bodies = [BodyRef(sp, True, 300.0, 0.8)]
+    bodies = [BodyRef(sp, True, 0.8, model)]
 
     def tick():
         for _ in range(SUBSTEPS):

@@ -21,15 +21,17 @@ links/bodies). :class:`FieldParams` are read when the field is built:
   the load over neighbouring taxels. Both steps conserve the force: the taxel normal loads of a
   link sum to the engine's normal force. A flat plate loads all taxels under it evenly; a
   sphere peaks under its pole and decays with distance.
-* **Soft objects** (PyBullet reports no usable rigid-soft force) - indentation from geometry:
-  the deformed simulation-mesh nodes (``getMeshData``) are compared with their rest
-  configuration (captured at the first call, moved by a weighted Kabsch fit of the far nodes,
-  i.e. the object's rigid motion); a taxel's indentation is the Gaussian-weighted outward
-  (along its normal) displacement of the nodes near it. Force = indentation x series stiffness
-  ``k_skin k_obj / (k_skin + k_obj)`` with ``k_obj = BodyRef.stiffness_N_per_m`` (per taxel).
-* **Shear** - stick-slip per taxel: a tangential spring (``shear_stiffness_N_per_m``) anchored
-  at first contact to the object's material point (rigid: in the body's field frame, i.e. the
-  frame of its collision shape; soft: to the nearest mesh node), plus (rigid) the distributed
+* **Soft objects** (PyBullet reports no usable rigid-soft force) - the force from the body's own
+  mesh (:mod:`twin.tactile.soft`): each node's external force is minus its Neo-Hookean elastic
+  force (the engine's) minus its weight; the nodes are shared among the body's contact points
+  (nearest within ``soft_reach_edges`` mesh edges), and each hand contact's force, split into its
+  normal and tangential parts, is pressed into the skin as a Hertz patch (radius from the link's
+  normal load, ``fallback_radius_m`` and the object's modulus) over the taxels facing it; the
+  tangential part is shared in proportion to the normal load, within the friction cone. Needs the
+  body's :class:`~twin.tactile.soft.SoftBodyModel` (``BodyRef.model``).
+* **Shear** (rigid) - stick-slip per taxel: a tangential spring (``shear_stiffness_N_per_m``) anchored
+  at first contact to the object's material point (in the body's field frame, i.e. the
+  frame of its collision shape), plus the distributed
   engine friction; the sum is limited to the friction cone ``mu * normal`` and slipping re-anchors
   the spring. ``mu`` = object friction x the skin link's lateral friction (Bullet's combination
   rule).
@@ -46,6 +48,7 @@ import pybullet as p
 from twin.hand import HandSpec
 from twin.sim.world import base_frame_pose, base_inertial_inverse
 from twin.tactile import kernels
+from twin.tactile.soft import SoftBodyModel, hertz_radius_m, hertz_weights, share_nodes
 
 if TYPE_CHECKING:  # annotations only
     from twin.tactile.transducer import Transducer
@@ -68,8 +71,12 @@ class FieldParams:
     # 1: the load at the taxel centre only
     cell_samples: int = 3
     fallback_radius_m: float = 0.01  # surface curvature radius assumed for mesh shapes
-    soft_node_radius_m: float = 3.0e-3  # nodes within this distance of a taxel inform its indentation
-    soft_margin_m: float = 0.5e-3  # contact margin between soft nodes and the skin (no load)
+    # soft: a mesh node's force goes to its nearest contact point within this many mean mesh edges
+    soft_reach_edges: float = 1.0
+    soft_min_facing: float = 0.3  # soft: taxels whose normal is within ~73 deg of the contact normal carry its patch
+    # soft: the patch radius is the Hertz radius widened by this many mean mesh edges (added in quadrature):
+    # a contact point of a coarse mesh stands for the pressure over the faces around it
+    soft_patch_edges: float = 0.4
     engine_shear: bool = True  # add the engine's lateral friction (rigid) to the stick-slip spring
     # rigid, with engine_shear: the springs only redistribute the engine's tangential force over a link's
     # taxels (the reading's excess over it is taken off in proportion to the load; the stick-slip state is
@@ -80,22 +87,25 @@ class FieldParams:
 
     def validate(self) -> None:
         for name in ("skin_stiffness_N_per_m", "shear_stiffness_N_per_m", "spread_sigma_m", "contact_range_m",
-                     "fallback_radius_m", "soft_node_radius_m"):
+                     "fallback_radius_m", "soft_reach_edges", "soft_patch_edges"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"field '{name}' must be > 0")
         if not 1 <= int(self.cell_samples) <= 7 or int(self.cell_samples) != self.cell_samples:
             raise ValueError("field 'cell_samples' must be an integer in 1..7")
-        if self.soft_margin_m < 0 or self.min_normal_N < 0:
-            raise ValueError("fields 'soft_margin_m' and 'min_normal_N' must be >= 0")
+        if self.min_normal_N < 0:
+            raise ValueError("field 'min_normal_N' must be >= 0")
+        if not -1.0 <= self.soft_min_facing <= 1.0:
+            raise ValueError("field 'soft_min_facing' must be a cosine in [-1, 1]")
 
 
 class BodyRef(NamedTuple):
-    """An object the skin can touch. ``stiffness_N_per_m``: object stiffness per taxel cell (soft only)."""
+    """An object the skin can touch: its engine id, whether it is a soft (FEM) body, its friction and,
+    for a soft body, its :class:`~twin.tactile.soft.SoftBodyModel` (rest mesh and material)."""
 
     body_id: int
     is_soft: bool = False
-    stiffness_N_per_m: float = float("inf")
     friction: float = 0.5
+    model: SoftBodyModel | None = None
 
 
 class _Shape(NamedTuple):
@@ -104,20 +114,6 @@ class _Shape(NamedTuple):
     pos: np.ndarray  # shape frame in the body (COM) frame
     rot: np.ndarray
     at_com: bool = False  # the shape frame is the body frame (pos 0, rot I)
-
-
-class _SoftRest(NamedTuple):
-    rest: np.ndarray  # (M, 3) world node positions at capture
-    center: np.ndarray
-
-
-class _Stick:
-    """Stick-slip state of one soft body over all taxels."""
-
-    def __init__(self, n: int):
-        self.active = np.zeros(n, bool)
-        self.anchor = np.zeros((n, 3))  # world offset of the anchor from its mesh node, m
-        self.node = np.zeros(n, np.int64)
 
 
 class _RigidStick:
@@ -412,8 +408,7 @@ class ContactField:
             g[g < 1e-6] = 0.0
             self.spread[l] = g / g.sum(axis=0, keepdims=True)
         self._shapes: dict[int, _BodyGeom] = {}
-        self._soft_rest: dict[int, _SoftRest] = {}
-        self._stick: dict[int, _Stick | _RigidStick] = {}  # per body (rigid: views of the stacked state)
+        self._stick: dict[int, _RigidStick] = {}  # per rigid body: views of the stacked state
         self._palm_inertial_inverse = base_inertial_inverse(client_id, hand_id)
         self.last_world: tuple[np.ndarray, np.ndarray] | None = None
         self._local_stack = np.ascontiguousarray(
@@ -453,8 +448,8 @@ class ContactField:
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
-        """Forget stick-slip anchors, cached shapes and soft rest shapes (re-read at the next compute)."""
-        self._soft_rest.clear()
+        """Forget stick-slip anchors and cached shapes (re-read at the next compute)."""
+        self._gravity: np.ndarray | None = None  # read at the first soft sample
         self._stick.clear()
         self._shapes.clear()
         self._plans.clear()  # they hold the stick-state rows
@@ -464,11 +459,6 @@ class ContactField:
         self._r_act = np.zeros((4, self.n + _ROW_PAD), bool)  # (B, 369) spring engaged (column 368: scratch)
         self._r_anc = np.zeros((4, 3, self.n + _ROW_PAD))  # (B, 3, 369) anchor, field frame m (coordinate-major)
         self._r_engaged: set[int] = set()  # rows that may have an engaged spring
-
-    def capture_soft_rest(self, body_id: int) -> None:
-        """Take the soft body's current mesh as its undeformed rest shape."""
-        nodes = self._nodes(body_id)
-        self._soft_rest[body_id] = _SoftRest(nodes.copy(), nodes.mean(axis=0))
 
     # ------------------------------------------------------------------ geometry
     def _link_poses(self, links: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -647,8 +637,7 @@ class ContactField:
         if soft:
             P, Fr = self.taxel_world()
             for b in soft:
-                fn_s, ft_s, nearest = self._soft_normal(b, P, Fr)
-                out += self._soft_shear(b, P, Fr, fn_s, ft_s, nearest)
+                out += self._soft_field(b, P, Fr)
         return out
 
     def _release(self, rigid: list[BodyRef]) -> None:
@@ -1052,101 +1041,58 @@ class ContactField:
             ft[gv] = (smp.fnk[:, :, None] * smp.a[:, None, 30:33])[valid] * self.params.shear_stiffness_N_per_m
         return fn, ft
 
-    def _soft_normal(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray):
-        """Soft body: per-taxel normal load (368,) from node indentation; returns nearest node per taxel."""
+    def soft_contact_forces(self, b: BodyRef) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
+        """A soft body's contact forces (see :mod:`twin.tactile.soft`): one ``(body, link, position (3,) m,
+        normal (3,), force (3,) N)`` per engine contact point of the body; ``position`` on the other body,
+        ``normal`` from it towards the soft body, ``force`` the world force on the soft body there."""
+        model = b.model
+        if model is None:
+            raise ValueError(f"soft body {b.body_id}: no SoftBodyModel (BodyRef.model) to read its contact forces")
+        cps = p.getContactPoints(bodyA=b.body_id, physicsClientId=self.cid)
+        if not cps:
+            return []
+        x = self._nodes(b.body_id)
+        if len(x) != model.n_nodes:
+            raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {model.n_nodes}")
+        if self._gravity is None:
+            prm = p.getPhysicsEngineParameters(physicsClientId=self.cid)
+            self._gravity = np.array([prm["gravityAccelerationX"], prm["gravityAccelerationY"],
+                                      prm["gravityAccelerationZ"]])
+        u = model.external_forces(x, self._gravity)
+        pos = np.array([cp[6] for cp in cps])
+        force = share_nodes(x, pos, self.params.soft_reach_edges * model.edge_m) @ u  # (C, 3)
+        return [(int(cp[2]), int(cp[4]), pos[k], np.asarray(cp[7], float), force[k]) for k, cp in enumerate(cps)]
+
+    def _soft_field(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray) -> np.ndarray:
+        """Soft body: (368, 3) N (x, y shear; z normal) from its contact forces on the hand's sensored links."""
         prm = self.params
-        fn = np.zeros(self.n)
-        ft = np.zeros((self.n, 3))
-        nodes = self._nodes(b.body_id)
-        if b.body_id not in self._soft_rest or len(self._soft_rest[b.body_id].rest) != len(nodes):
-            self.capture_soft_rest(b.body_id)
-        rest = self._soft_rest[b.body_id].rest
-        r = prm.soft_node_radius_m
-        ks, ko = prm.skin_stiffness_N_per_m, b.stiffness_N_per_m
-        keff = ks if not np.isfinite(ko) else ks * ko / (ks + ko)
-        if self.compiled:
-            nearest = np.empty(self.n, np.int64)
-            if kernels.soft_indent(nodes, rest, P, Fr, r, prm.soft_margin_m, keff, fn, nearest):
-                self._soft_spread(fn)
-            return fn, ft, nearest
-        lo, hi = nodes.min(axis=0) - r, nodes.max(axis=0) + r
-        cand = np.flatnonzero(((P >= lo) & (P <= hi)).all(axis=1))
-        nearest = np.full(self.n, -1)
-        if len(cand) == 0:
-            return fn, ft, nearest
-        d2 = ((P[cand, None, :] - nodes[None, :, :]) ** 2).sum(-1)  # (C, M)
-        # rigid motion of the body from the nodes far from every taxel (weighted Kabsch)
-        wfar = 1.0 - np.exp(-d2.min(axis=0) / (2 * (2 * r) ** 2))
-        if wfar.sum() < 1e-9:
-            wfar = np.ones(len(nodes))
-        ca, cb = (wfar @ rest) / wfar.sum(), (wfar @ nodes) / wfar.sum()
-        H = ((rest - ca) * wfar[:, None]).T @ (nodes - cb)
-        U, _, Vt = np.linalg.svd(H)
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        Rk = Vt.T @ D @ U.T
-        u = nodes - ((rest - ca) @ Rk.T + cb)  # (M, 3) deformation displacement
-        normals = Fr[cand, :, 2]
-        w = np.exp(-d2 / (2 * (r / 2) ** 2)) * (d2 < r * r)
-        push = np.einsum("mk,ck->cm", u, normals)  # outward push of node m along taxel c's normal
-        # only nodes touching the skin (within margin + r of the taxel plane) load it
-        wsum = w.sum(axis=1)
-        indent = np.where(wsum > 1e-12, (w * np.maximum(push, 0.0)).sum(axis=1) / np.maximum(wsum, 1e-12), 0.0)
-        indent = np.maximum(indent - prm.soft_margin_m, 0.0)
-        fn[cand] = keff * indent
-        self._soft_spread(fn)
-        nearest[cand] = d2.argmin(axis=1)
-        return fn, ft, nearest
-
-    def _soft_spread(self, fn: np.ndarray) -> None:
-        """The skin spread of soft loads ``fn`` (368,) N, in place, on the links that carry load (force-conserving)."""
-        for slot in np.unique(self.taxel_slot[fn > 0]):
-            l = int(self.links[slot])
-            idx = self.link_taxels[l]
-            fn[idx] = self.spread[l] @ fn[idx]
-
-    def _soft_shear(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray, fn: np.ndarray, ft: np.ndarray,
-                    nearest: np.ndarray) -> np.ndarray:
-        """Soft body: stick-slip shear on the taxels that touch (or held an anchor); packs (368, 3) x, y, z N.
-
-        ``fn`` (368,) N, ``ft`` (368, 3) world N, ``nearest`` (368,) nearest mesh node per taxel (-1: none).
-        """
-        prm = self.params
-        st = self._stick.setdefault(b.body_id, _Stick(self.n))
-        touch_all = fn > prm.min_normal_N
-        sub = np.flatnonzero(touch_all | st.active)
         out = np.zeros((self.n, 3))
-        out[:, 2] = fn
-        if len(sub) == 0:
-            st.active = touch_all
-            return out
-        touch = touch_all[sub]
-        new = touch & ~st.active[sub]
-        Ps, Frs, fts = P[sub], Fr[sub], ft[sub]
-        node, anchor = st.node[sub], st.anchor[sub]
-        nodes = self._nodes(b.body_id)
-        near = nearest[sub]
-        ok = new & (near >= 0)
-        node[ok] = near[ok]
-        anchor[ok] = nodes[node[ok]] - Ps[ok]  # node position at first contact, relative to the taxel
-        anchor_w = nodes[node] - anchor  # material point that was under the taxel
-        normals = Frs[:, :, 2]
-        d = anchor_w - Ps
-        d -= (d * normals).sum(1, keepdims=True) * normals
-        d[~touch] = 0.0
-        spring = prm.shear_stiffness_N_per_m * d
-        et = fts - (fts * normals).sum(1, keepdims=True) * normals
-        total = spring + et
-        lim = b.friction * self.taxel_friction[sub] * fn[sub]
-        mag = np.linalg.norm(total, axis=1)
-        slip = touch & (mag > lim)
-        scale = np.where(slip, lim / np.maximum(mag, 1e-15), 1.0)
-        total = total * scale[:, None]
-        # re-anchor slipping taxels so the spring carries exactly what is left inside the cone
-        sp_new = (total - et)[slip] / prm.shear_stiffness_N_per_m
-        anchor[slip] = nodes[node[slip]] - (Ps[slip] + sp_new)
-        st.node[sub], st.anchor[sub] = node, anchor
-        st.active = touch_all
-        total[~touch] = 0.0
-        out[sub, 0] = (total * Frs[:, :, 0]).sum(1)
-        out[sub, 1] = (total * Frs[:, :, 1]).sum(1)
+        per_link: dict[int, list] = {}
+        for body, link, pos, nrm, f in self.soft_contact_forces(b):
+            if body != self.hand or link not in self.link_taxels:
+                continue
+            fn = float(f @ nrm)
+            if fn > 0:
+                per_link.setdefault(link, []).append((pos, nrm, fn, f - fn * nrm))
+        E, nu = b.model.young_Pa, b.model.poisson
+        for link, cs in per_link.items():
+            idx = self.link_taxels[link]
+            pos = np.array([c[0] for c in cs])  # (C, 3) m
+            nrm = np.array([c[1] for c in cs])
+            fn = np.array([c[2] for c in cs])  # (C,) N
+            ft = np.array([c[3] for c in cs])  # (C, 3) N on the object
+            a = math.hypot(hertz_radius_m(float(fn.sum()), prm.fallback_radius_m, E, nu),
+                           prm.soft_patch_edges * b.model.edge_m)
+            w = hertz_weights(P[idx], Fr[idx], self.cell_m[idx], self._cell_off, pos, nrm, a, prm.soft_min_facing)
+            s = w.sum(axis=1, keepdims=True)  # (C, 1); 0: the contact lies where this link has no taxels
+            w = np.divide(w, s, out=np.zeros_like(w), where=s > 0)
+            load = self.spread[link] @ (fn @ w)
+            shear = self.spread[link] @ -(w.T @ ft)  # the force the object exerts on the skin
+            shear -= (shear * Fr[idx, :, 2]).sum(1, keepdims=True) * Fr[idx, :, 2]
+            lim = b.friction * self.taxel_friction[idx] * load
+            mag = np.linalg.norm(shear, axis=1)
+            shear *= np.where(mag > lim, lim / np.maximum(mag, 1e-15), 1.0)[:, None]
+            out[idx, 0] = (shear * Fr[idx, :, 0]).sum(1)
+            out[idx, 1] = (shear * Fr[idx, :, 1]).sum(1)
+            out[idx, 2] = load
         return out

@@ -516,72 +516,6 @@ def taxel_poses(lp: np.ndarray, slot: np.ndarray, local: np.ndarray, P: np.ndarr
                     Fr[i, a, c - 1] = v
 
 
-@_jit
-def soft_indent(nodes: np.ndarray, rest: np.ndarray, P: np.ndarray, Fr: np.ndarray, r: float, margin: float,
-                keff: float, loads: np.ndarray, nearest: np.ndarray) -> int:
-    """Soft body indentation loads (see :meth:`twin.tactile.field.ContactField._soft_normal`): mesh nodes
-    ``nodes`` (M, 3) m and their rest shape ``rest`` (M, 3), taxels ``P`` (n, 3) m with frames ``Fr``
-    (n, 3, 3); node radius ``r`` m, contact margin m, series stiffness ``keff`` N/m. Writes the loads
-    (n,) N before the skin spread and the nearest node (n,) (-1: not a candidate); returns the number of
-    candidate taxels (inside the nodes' bounding box grown by ``r``)."""
-    M, n = nodes.shape[0], P.shape[0]
-    lo = np.empty(3)
-    hi = np.empty(3)
-    for a in range(3):
-        lo[a] = nodes[:, a].min() - r
-        hi[a] = nodes[:, a].max() + r
-    cand = np.empty(n, np.int64)
-    C = 0
-    for i in range(n):
-        loads[i] = 0.0
-        nearest[i] = -1
-        if lo[0] <= P[i, 0] <= hi[0] and lo[1] <= P[i, 1] <= hi[1] and lo[2] <= P[i, 2] <= hi[2]:
-            cand[C] = i
-            C += 1
-    if C == 0:
-        return 0
-    d2 = np.empty((C, M))
-    for c in range(C):
-        i = cand[c]
-        for m in range(M):
-            dx, dy, dz = P[i, 0] - nodes[m, 0], P[i, 1] - nodes[m, 1], P[i, 2] - nodes[m, 2]
-            d2[c, m] = dx * dx + dy * dy + dz * dz
-    # rigid motion of the body from the nodes far from every taxel (weighted Kabsch)
-    wfar = np.empty(M)
-    for m in range(M):
-        wfar[m] = 1.0 - np.exp(-d2[:, m].min() / (2 * (2 * r) ** 2))
-    if wfar.sum() < 1e-9:
-        wfar[:] = 1.0
-    ws = wfar.sum()
-    ca = (wfar @ rest) / ws
-    cb = (wfar @ nodes) / ws
-    H = ((rest - ca) * wfar.reshape(-1, 1)).T @ (nodes - cb)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T))
-    Rk = Vt.T @ D @ U.T
-    u = nodes - ((rest - ca) @ Rk.T + cb)  # (M, 3) deformation displacement
-    sig2 = 2 * (r / 2) ** 2
-    for c in range(C):
-        i = cand[c]
-        nx, ny, nz = Fr[i, 0, 2], Fr[i, 1, 2], Fr[i, 2, 2]
-        wsum = 0.0
-        acc = 0.0
-        best = np.inf
-        for m in range(M):
-            dd = d2[c, m]
-            if dd < best:
-                best = dd
-                nearest[i] = m
-            w = np.exp(-dd / sig2) * (1.0 if dd < r * r else 0.0)
-            push = u[m, 0] * nx + u[m, 1] * ny + u[m, 2] * nz
-            wsum += w
-            acc += w * max(push, 0.0)
-        ind = acc / max(wsum, 1e-12) if wsum > 1e-12 else 0.0
-        loads[i] = keff * max(ind - margin, 0.0)
-    return C
-
-
 def warm_up() -> float:
     """Compile (or load from the on-disk cache) the kernels on tiny inputs; returns the seconds it took
     (the first call of a process; later calls return at once). A compilation (no cache yet) says so on
@@ -607,9 +541,6 @@ def warm_up() -> float:
     transduce_sample(np.zeros((1, 3)), *maps, np.zeros((1, 3)), 0.01, np.zeros((1, 1, 3)), 0, z, np.ones(3))
     q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     taxel_poses(q, np.zeros(1, np.int64), np.zeros((1, 3, 4)), np.zeros((1, 3)), np.zeros((1, 3, 3)))
-    nodes = np.random.default_rng(0).normal(size=(6, 3))
-    soft_indent(nodes, nodes.copy(), nodes[:2].copy(), np.tile(np.eye(3), (2, 1, 1)), 0.5, 0.0, 1.0, np.zeros(2),
-                np.zeros(2, np.int64))
     b2 = np.zeros((1, 3))
     predict_block(np.zeros((1, 3), np.uint16), b2, b2.copy(), b2.copy(), 0, z, 1.0, z, z, z, z, True)
     _WARM = True

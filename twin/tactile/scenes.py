@@ -5,6 +5,7 @@ directly on a client, without a ``twin.sim.World``. Every call passes ``physicsC
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,9 @@ import pybullet as p
 from twin.core.pose import matrix_to_quat, quat_to_matrix
 from twin.hand import HandSpec
 from twin.sim.world import base_frame_pose
+from twin.stdio import redirect_fd
+from twin.tactile.field import BodyRef
+from twin.tactile.soft import SoftBodyModel
 
 
 @dataclass(frozen=True)
@@ -35,11 +39,15 @@ def link_index_map(client_id: int, body_id: int) -> dict[str, int]:
 
 
 def make_hand_scene(spec: HandSpec, *, deformable: bool = False, q_rad: np.ndarray | None = None,
-                    timestep_s: float = 1.0 / 240.0, gravity: bool = False) -> HandScene:
-    """A DIRECT client with the hand at ``q_rad`` (16,) rad (default zeros), held by position motors."""
+                    timestep_s: float = 1.0 / 240.0, gravity: bool = False, soft_substeps: int = 3) -> HandScene:
+    """A DIRECT client with the hand at ``q_rad`` (16,) rad (default zeros), held by position motors;
+    ``deformable``: a deformable world with the world's FEM settings (``soft_substeps`` engine sub-steps
+    per step, as ``WorldConfig.soft_substeps``)."""
     cid = p.connect(p.DIRECT)
-    if deformable:
+    if deformable:  # as the world sets it up (without the SDF voxel size, FEM bodies under load explode)
         p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=cid)
+        p.setPhysicsEngineParameter(sparseSdfVoxelSize=0.25, numSubSteps=soft_substeps, numSolverIterations=50,
+                                    deterministicOverlappingPairs=1, physicsClientId=cid)
     p.setTimeStep(timestep_s, physicsClientId=cid)
     p.setGravity(0, 0, -9.81 if gravity else 0.0, physicsClientId=cid)
     hid = p.loadURDF(str(spec.urdf_path), useFixedBase=True, physicsClientId=cid)
@@ -151,11 +159,104 @@ def write_box_vtk(path: str | Path, size_m, divisions=(6, 6, 4)) -> Path:
 
 
 def make_sponge(client_id: int, vtk_path: str | Path, pos, orn=(0, 0, 0, 1), mass_kg: float = 0.02,
-                young_Pa: float = 3000.0, friction: float = 0.8) -> int:
-    """A soft box sponge (Neo-Hookean FEM) from :func:`write_box_vtk`; needs a deformable world."""
+                young_Pa: float = 3000.0, friction: float = 0.8) -> tuple[int, SoftBodyModel]:
+    """A soft box sponge (Neo-Hookean FEM, Poisson 0.3) from :func:`write_box_vtk`; needs a deformable
+    world. Returns its body id and its :class:`SoftBodyModel`."""
     mu = young_Pa / (2 * 1.3)
     lam = young_Pa * 0.3 / (1.3 * 0.4)
-    return p.loadSoftBody(str(vtk_path), basePosition=list(map(float, pos)), baseOrientation=orn, scale=1.0,
-                          mass=mass_kg, useNeoHookean=1, NeoHookeanMu=mu, NeoHookeanLambda=lam,
-                          NeoHookeanDamping=0.01, useSelfCollision=0, frictionCoeff=friction,
-                          collisionMargin=0.0005, useFaceContact=1, physicsClientId=client_id)
+    bid = p.loadSoftBody(str(vtk_path), basePosition=list(map(float, pos)), baseOrientation=orn, scale=1.0,
+                         mass=mass_kg, useNeoHookean=1, NeoHookeanMu=mu, NeoHookeanLambda=lam,
+                         NeoHookeanDamping=0.01, useSelfCollision=0, frictionCoeff=friction,
+                         collisionMargin=0.0005, useFaceContact=1, physicsClientId=client_id)
+    return bid, SoftBodyModel.from_vtk(vtk_path, mu, lam, mass_kg)
+
+
+@dataclass
+class SoftPress:
+    """A soft object pressed onto the palm by a plate on a prismatic joint with a set force (see
+    :func:`soft_press_rig`). ``ref``: the object's :class:`BodyRef`; ``normal`` (3,): the palm's outward
+    normal (the press acts along ``-normal``)."""
+
+    scene: HandScene
+    ref: BodyRef
+    indenter_id: int
+    normal: np.ndarray
+    load_N: float = 0.0
+
+    def set_load(self, load_N: float) -> None:
+        """Push the plate towards the palm with ``load_N`` N from the next step on."""
+        if not np.isfinite(load_N) or load_N < 0:
+            raise ValueError(f"load_N must be a finite force >= 0, got {load_N}")
+        self.load_N = float(load_N)
+
+    def step(self, n: int = 1) -> None:
+        """``n`` engine steps with the plate's force applied."""
+        cid = self.scene.client_id
+        for _ in range(n):
+            p.setJointMotorControl2(self.indenter_id, 0, p.TORQUE_CONTROL, force=-self.load_N, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+
+
+def soft_press_rig(spec: HandSpec, obj, vtk_dir: str | Path, *, refine: int = 1, timestep_s: float = 1.0 / 240.0,
+                   soft_substeps: int = 3, plate_mass_kg: float = 0.05) -> SoftPress:
+    """A zero-gravity deformable scene: the soft ``obj`` (``twin.sim.objects.ObjectSpec``; its mesh with
+    ``refine`` times as many cells per axis) lies on the palm, its thinnest axis along the palm normal,
+    under a rigid plate wider than the object on a prismatic joint along the normal (the plate does not
+    collide with the hand). Every force on the hand then comes through the object, so at rest the hand
+    carries the plate's force. Fingers straight, thumb at its lower limit."""
+    from twin.sim.softmesh import make_tet_mesh, write_vtk
+
+    if not obj.soft:
+        raise ValueError(f"{obj.name}: not a soft object")
+    q = np.zeros(16)
+    q[12] = 0.263  # the thumb's lower limit, beside the palm
+    scene = make_hand_scene(spec, deformable=True, q_rad=q, timestep_s=timestep_s, soft_substeps=soft_substeps)
+    cid = scene.client_id
+    sp = obj.soft_params
+    grid = tuple(int((g - 1) * refine + 1) for g in sp.grid)
+    mesh = make_tet_mesh("ellipsoid" if obj.shape == "sphere" else obj.shape, tuple(obj.size_m), grid)
+    vtk = write_vtk(Path(vtk_dir) / f"{obj.name}_{'x'.join(map(str, grid))}.vtk", mesh)
+    lay = spec.layout
+    idx = np.flatnonzero(lay.link == "palm_link")
+    bp, bo = base_frame_pose(cid, scene.hand_id)
+    R = quat_to_matrix(np.asarray(bo))
+    c = R @ lay.pos_m[idx].mean(axis=0) + bp
+    n = R @ lay.normal[idx].mean(axis=0)
+    n /= np.linalg.norm(n)
+    sx = R @ lay.shear_x[idx[0]]
+    sx -= (sx @ n) * n
+    sx /= np.linalg.norm(sx)
+    thin = int(np.argmin(obj.size_m))
+    a1, a2 = [k for k in range(3) if k != thin]
+    axes = np.zeros((3, 3))
+    axes[:, thin], axes[:, a1] = n, sx
+    axes[:, a2] = np.cross(axes[:, (a2 + 1) % 3], axes[:, (a2 + 2) % 3])  # right-handed
+    qo = tuple(matrix_to_quat(axes))
+    h = float(obj.size_m[thin])
+    pos = c + n * (h / 2 + sp.collision_margin_m + 1e-3)
+    with redirect_fd(1, os.devnull):  # loadSoftBody prints mesh statistics from C
+        bid = p.loadSoftBody(str(vtk), basePosition=pos.tolist(), baseOrientation=qo, scale=1.0, mass=obj.mass_kg,
+                             useNeoHookean=1, NeoHookeanMu=sp.mu_Pa, NeoHookeanLambda=sp.lambda_Pa,
+                             NeoHookeanDamping=max(sp.damping, 0.01), collisionMargin=sp.collision_margin_m,
+                             useSelfCollision=0, useFaceContact=int(sp.use_face_contact), frictionCoeff=obj.friction,
+                             physicsClientId=cid)
+    model = SoftBodyModel.from_mesh(mesh.nodes, mesh.tets, sp.mu_Pa, sp.lambda_Pa, obj.mass_kg)
+    nodes = np.asarray(p.getMeshData(bid, -1, flags=p.MESH_DATA_SIMULATION_MESH, physicsClientId=cid)[1])
+    top = float(((nodes - c) @ n).max())
+    half = [float(s) / 2 + 0.01 for s in obj.size_m]
+    half[thin] = 0.003
+    plate = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+    axis = [0.0, 0.0, 0.0]
+    axis[thin] = 1.0
+    base = c + n * (top + 0.003 + sp.collision_margin_m + 5e-4)
+    ind = p.createMultiBody(0, -1, basePosition=base.tolist(), baseOrientation=qo,
+                            linkMasses=[plate_mass_kg], linkCollisionShapeIndices=[plate], linkVisualShapeIndices=[-1],
+                            linkPositions=[[0, 0, 0]], linkOrientations=[[0, 0, 0, 1]],
+                            linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
+                            linkParentIndices=[0], linkJointTypes=[p.JOINT_PRISMATIC], linkJointAxis=[axis],
+                            physicsClientId=cid)
+    p.setJointMotorControl2(ind, 0, p.VELOCITY_CONTROL, force=0, physicsClientId=cid)
+    for link in scene.link_index.values():
+        for il in (-1, 0):
+            p.setCollisionFilterPair(ind, scene.hand_id, il, link, 0, physicsClientId=cid)
+    return SoftPress(scene, BodyRef(bid, True, float(obj.friction), model), ind, n)

@@ -20,6 +20,7 @@ from twin.assets import asset_dir
 from twin.config import load_config
 from twin.hand import HandSpec, load_hand
 from twin.tactile.field import BodyRef, ContactField, FieldParams, shape_link
+from twin.tactile.soft import object_model
 from twin.tactile.transducer import DEFAULT_CONFIG, Transducer, TransducerParams, load_baseline
 from twin.tactile.xela import XelaFrame, parse_frame, serialize_frame
 
@@ -62,17 +63,6 @@ class SensorConfig:
     transducer: TransducerParams
 
 
-def _soft_stiffness(spec) -> float:
-    for name in ("stiffness_N_per_m", "soft_stiffness_N_per_m", "contact_stiffness_N_per_m"):
-        v = getattr(spec, name, None)
-        if v is not None:
-            return float(v)
-    soft = getattr(spec, "soft", None)
-    if soft is not None:
-        return _soft_stiffness(soft)
-    return 200.0
-
-
 def _object_friction(world, obj, soft: bool) -> float:
     """The friction the engine applies to the world's object: a rigid body's lateral friction as set in
     the engine (World randomises it: nominal x friction scale), else the applied value the world
@@ -101,13 +91,13 @@ def world_bodies(world) -> list[BodyRef]:
     if obj is not None and getattr(obj, "body_id", None) is not None:
         spec = getattr(obj, "spec", None)
         soft = bool(getattr(obj, "is_soft", False))
-        out.append(BodyRef(int(obj.body_id), soft, _soft_stiffness(spec) if soft else float("inf"),
-                           _object_friction(world, obj, soft)))
+        model = object_model(spec) if soft and getattr(spec, "soft_params", None) is not None else None
+        out.append(BodyRef(int(obj.body_id), soft, _object_friction(world, obj, soft), model))
     table = getattr(world, "table_id", None)
     if table is not None and table >= 0:
         # the lawn is link 0 of the table (a prismatic joint on a fixed base); a jointless table is its base
         fr = p.getDynamicsInfo(table, shape_link(world.client_id, table), physicsClientId=world.client_id)[1]
-        out.append(BodyRef(int(table), False, float("inf"), float(fr)))
+        out.append(BodyRef(int(table), False, float(fr)))
     return out
 
 
