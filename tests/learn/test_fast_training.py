@@ -277,3 +277,26 @@ def test_sim_eval_runs_the_policy_in_the_sim(tmp_path, trial_dirs):
     assert best["extra"]["sim_eval"][0]["object"] == "corrugated_box"
     assert res.best_success in (0.0, 1.0)
     assert torch.get_num_threads() == 1  # the trainer's thread count survives the policy's own setting
+
+
+def test_a_diverged_eval_scene_is_a_failure_not_a_crash(tmp_path, trial_dirs, monkeypatch):
+    """A soft object that explodes during the closed-loop check fails its scene; training goes on."""
+    from twin.learn.train import EvalScene, train
+    from twin.orchestrate import campaigns
+    from twin.sim.world import SimulationDiverged
+
+    real = campaigns.run_sim_trial
+
+    def run(obj, *a, **kw):
+        if obj == "pet_bottle_bag":
+            raise SimulationDiverged(obj, 1012, 24.55, "a node is 1.02 m from the workspace centre (limit 1.0 m)")
+        return real(obj, *a, **kw)
+
+    monkeypatch.setattr(campaigns, "run_sim_trial", run)
+    cfg = _tiny_cfg(tmp_path, trial_dirs, "sim", steps=2)
+    cfg.eval_every_steps, cfg.eval_ticks = 2, 10
+    cfg.eval_scenes = [EvalScene("pet_bottle_bag", 90.0, 1012), EvalScene("corrugated_box", 90.0, 0)]
+    res = train(cfg, progress=False, tensorboard=False, sim_evaluator=campaigns.evaluate_in_sim)
+    rows = list(csv.DictReader(open(res.out_dir / "sim_eval.csv")))
+    assert [r["object"] for r in rows] == ["pet_bottle_bag", "corrugated_box"]
+    assert rows[0]["success"] == "False" and rows[0]["axis_error_deg"] == ""

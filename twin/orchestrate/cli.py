@@ -366,10 +366,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     records, first = [], []
     for t in tasks:
         p = trial_dir / t.filename()
-        if not p.exists():
+        orient = t.orientation_deg if yaw_columns[t.object] else None
+        if not p.exists():  # a trial whose soft object diverged is a failure, not left out
+            if report.failed.get(t.filename(), "").startswith("SimulationDiverged"):
+                records.append(EvalRecord(args.controller, t.object, orient, False))
+                first.append(records[-1])
             continue
         m = read_meta(p)
-        orient = t.orientation_deg if yaw_columns[t.object] else None
         records.append(EvalRecord(args.controller, t.object, orient, bool(m.success.get("success", False))))
         tries = m.extra.get("demo_attempts")
         first.append(EvalRecord(args.controller, t.object, orient,

@@ -20,6 +20,7 @@ from twin.core.trial import write_trial
 from twin.orchestrate.plan import TrialTask
 from twin.sim.config import SceneConfig
 from twin.sim.objects import load_object_spec, object_source
+from twin.sim.world import SimulationDiverged
 
 CONTROLLERS = ("demo", "hold", "replay", "policy")
 
@@ -95,8 +96,9 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
     ``options``: ``backend`` and ``scene`` (field overrides), ``demo`` (DemoConfig field overrides),
     ``checkpoint``, ``trial``, ``closed_loop_ratio``, ``attempts`` (demo only: a search that reruns the
     same scene with ``demo_variant`` 1, 2, ... until one succeeds, at most this many runs in all; the trial
-    returned is the first success, or the last run, and ``meta.extra["demo_attempts"]`` lists each run's
-    overrides and result)."""
+    returned is the first success, or the last run that did not diverge (a run whose soft object diverges
+    is a failed attempt; if every run diverges, the last ``SimulationDiverged`` is raised), and
+    ``meta.extra["demo_attempts"]`` lists each run's overrides and result)."""
     options = dict(options or {})
     attempts = int(options.pop("attempts", 1))
     if attempts < 1:
@@ -106,15 +108,22 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
     if attempts == 1:
         return _run_sim_trial(object_name, orientation_deg, seed, controller, ticks=ticks, evaluate=evaluate,
                               options=options, progress=progress, early_table_retract_tick=early_table_retract_tick)
-    record = []
+    record, trial, diverged = [], None, None
     for k in range(attempts):
         opts = dict(options, demo=demo_variant(options.get("demo"), k, seed))
-        trial = _run_sim_trial(object_name, orientation_deg, seed, controller, ticks=ticks, evaluate=True,
-                               options=opts, progress=progress, early_table_retract_tick=early_table_retract_tick)
+        try:
+            trial = _run_sim_trial(object_name, orientation_deg, seed, controller, ticks=ticks, evaluate=True,
+                                   options=opts, progress=progress, early_table_retract_tick=early_table_retract_tick)
+        except SimulationDiverged as exc:  # a run whose soft object exploded is a failed attempt
+            diverged = exc
+            record.append({"attempt": k, "success": False, "demo": opts["demo"], "diverged": str(exc)})
+            continue
         ok = bool(trial.meta.success.get("success", False))
         record.append({"attempt": k, "success": ok, "demo": opts["demo"]})
         if ok:
             break
+    if trial is None:
+        raise diverged
     trial.meta.extra["demo_attempts"] = record
     return trial
 
