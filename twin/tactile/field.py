@@ -1045,12 +1045,21 @@ class ContactField:
         """A soft body's contact forces (see :mod:`twin.tactile.soft`): one ``(body, link, position (3,) m,
         normal (3,), force (3,) N)`` per engine contact point of the body; ``position`` on the other body,
         ``normal`` from it towards the soft body, ``force`` the world force on the soft body there."""
+        got = self._soft_contacts(b)
+        if got is None:
+            return []
+        body, link, pos, nrm, force = got
+        return [(int(body[k]), int(link[k]), pos[k], nrm[k], force[k]) for k in range(len(body))]
+
+    def _soft_contacts(self, b: BodyRef) -> tuple[np.ndarray, ...] | None:
+        """:meth:`soft_contact_forces` as arrays: body (C,), link (C,), position (C, 3) m, normal (C, 3),
+        force (C, 3) N; None without contacts."""
         model = b.model
         if model is None:
             raise ValueError(f"soft body {b.body_id}: no SoftBodyModel (BodyRef.model) to read its contact forces")
         cps = p.getContactPoints(bodyA=b.body_id, physicsClientId=self.cid)
         if not cps:
-            return []
+            return None
         x = self._nodes(b.body_id)
         if len(x) != model.n_nodes:
             raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {model.n_nodes}")
@@ -1059,40 +1068,54 @@ class ContactField:
             self._gravity = np.array([prm["gravityAccelerationX"], prm["gravityAccelerationY"],
                                       prm["gravityAccelerationZ"]])
         u = model.external_forces(x, self._gravity)
-        pos = np.array([cp[6] for cp in cps])
+        ids = np.array([(cp[2], cp[4]) for cp in cps], np.int64)
+        geo = np.array([cp[6] + cp[7] for cp in cps])  # (C, 6): position on the other body, normal
+        pos = geo[:, :3]
         force = share_nodes(x, pos, self.params.soft_reach_edges * model.edge_m) @ u  # (C, 3)
-        return [(int(cp[2]), int(cp[4]), pos[k], np.asarray(cp[7], float), force[k]) for k, cp in enumerate(cps)]
+        return ids[:, 0], ids[:, 1], pos, geo[:, 3:], force
 
     def _soft_field(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray) -> np.ndarray:
-        """Soft body: (368, 3) N (x, y shear; z normal) from its contact forces on the hand's sensored links."""
+        """Soft body: (368, 3) N (x, y shear; z normal) from its contact forces on the hand's sensored links.
+
+        All of the body's hand contacts in one pass: each contact's Hertz weights over the taxels of its
+        link (radius from its link's load), normalised per contact; then the skin spread per link."""
         prm = self.params
         out = np.zeros((self.n, 3))
-        per_link: dict[int, list] = {}
-        for body, link, pos, nrm, f in self.soft_contact_forces(b):
-            if body != self.hand or link not in self.link_taxels:
-                continue
-            fn = float(f @ nrm)
-            if fn > 0:
-                per_link.setdefault(link, []).append((pos, nrm, fn, f - fn * nrm))
-        E, nu = b.model.young_Pa, b.model.poisson
-        for link, cs in per_link.items():
-            idx = self.link_taxels[link]
-            pos = np.array([c[0] for c in cs])  # (C, 3) m
-            nrm = np.array([c[1] for c in cs])
-            fn = np.array([c[2] for c in cs])  # (C,) N
-            ft = np.array([c[3] for c in cs])  # (C, 3) N on the object
-            a = math.hypot(hertz_radius_m(float(fn.sum()), prm.fallback_radius_m, E, nu),
-                           prm.soft_patch_edges * b.model.edge_m)
-            w = hertz_weights(P[idx], Fr[idx], self.cell_m[idx], self._cell_off, pos, nrm, a, prm.soft_min_facing)
-            s = w.sum(axis=1, keepdims=True)  # (C, 1); 0: the contact lies where this link has no taxels
-            w = np.divide(w, s, out=np.zeros_like(w), where=s > 0)
-            load = self.spread[link] @ (fn @ w)
-            shear = self.spread[link] @ -(w.T @ ft)  # the force the object exerts on the skin
-            shear -= (shear * Fr[idx, :, 2]).sum(1, keepdims=True) * Fr[idx, :, 2]
-            lim = b.friction * self.taxel_friction[idx] * load
-            mag = np.linalg.norm(shear, axis=1)
-            shear *= np.where(mag > lim, lim / np.maximum(mag, 1e-15), 1.0)[:, None]
-            out[idx, 0] = (shear * Fr[idx, :, 0]).sum(1)
-            out[idx, 1] = (shear * Fr[idx, :, 1]).sum(1)
-            out[idx, 2] = load
+        got = self._soft_contacts(b)
+        if got is None:
+            return out
+        body, link, pos, nrm, f = got
+        fn = (f * nrm).sum(axis=1)
+        slot = np.asarray(self._slot_lut, np.int64)[np.clip(link + 1, 0, len(self._slot_lut) - 1)]
+        sel = (body == self.hand) & (fn > 0) & (slot >= 0) & (link + 1 < len(self._slot_lut))
+        if not sel.any():
+            return out
+        slot, pos, nrm, fn = slot[sel], pos[sel], nrm[sel], fn[sel]
+        ft = f[sel] - fn[:, None] * nrm  # (C, 3) N on the object
+        slots, inv = np.unique(slot, return_inverse=True)
+        total = np.bincount(inv, fn)  # (L,) N per contacted link
+        a = np.hypot(hertz_radius_m(total, prm.fallback_radius_m, b.model.young_Pa, b.model.poisson),
+                     prm.soft_patch_edges * b.model.edge_m)[inv]  # (C,) m
+        idx = [self._slot_idx[s] for s in slots]
+        cat = np.concatenate(idx)
+        owner = np.repeat(np.arange(len(slots)), [len(i) for i in idx])  # (n,) link of each taxel
+        w = hertz_weights(P[cat], Fr[cat], self.cell_m[cat], self._cell_off, pos, nrm, a, prm.soft_min_facing)
+        w *= owner[None, :] == inv[:, None]  # a contact presses only its own link's taxels
+        s = w.sum(axis=1, keepdims=True)  # (C, 1); 0: the contact lies where its link has no taxels
+        w = np.divide(w, s, out=np.zeros_like(w), where=s > 0)
+        load, shear = fn @ w, -(w.T @ ft)  # shear: the force the object exerts on the skin
+        k0 = 0
+        for s_, i in zip(slots, idx):
+            k1 = k0 + len(i)
+            g = self.spread[int(self.links[s_])]
+            load[k0:k1], shear[k0:k1] = g @ load[k0:k1], g @ shear[k0:k1]
+            k0 = k1
+        nz = Fr[cat, :, 2]
+        shear -= (shear * nz).sum(axis=1, keepdims=True) * nz
+        lim = b.friction * self.taxel_friction[cat] * load
+        mag = np.linalg.norm(shear, axis=1)
+        shear *= np.where(mag > lim, lim / np.maximum(mag, 1e-15), 1.0)[:, None]
+        out[cat, 0] = (shear * Fr[cat, :, 0]).sum(axis=1)
+        out[cat, 1] = (shear * Fr[cat, :, 1]).sum(axis=1)
+        out[cat, 2] = load
         return out

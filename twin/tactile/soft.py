@@ -95,9 +95,12 @@ class SoftBodyModel:
         Ds = np.stack([x[t[:, 1]] - x0, x[t[:, 2]] - x0, x[t[:, 3]] - x0], axis=2)
         F = Ds @ self.dm_inv
         ic = np.einsum("tij,tij->t", F, F)
-        c0, c1, c2 = F[:, :, 0], F[:, :, 1], F[:, :, 2]
-        cof = np.stack([np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)], axis=2)
-        J = np.einsum("ti,ti->t", c0, cof[:, :, 0])
+        f_ = F.reshape(-1, 9).T  # rows: F[0,0], F[0,1], F[0,2], F[1,0], ...
+        a, b_, c, d, e, g, h, i, k = f_
+        cof = np.stack([e * k - g * i, g * h - d * k, d * i - e * h,
+                        c * i - b_ * k, a * k - c * h, b_ * h - a * i,
+                        b_ * g - c * e, c * d - a * g, a * e - b_ * d], axis=1).reshape(-1, 3, 3)  # cof F
+        J = a * cof[:, 0, 0] + b_ * cof[:, 0, 1] + c * cof[:, 0, 2]
         mu, lam = self.mu_Pa, self.lambda_Pa
         P = F * (mu * (1.0 - 1.0 / (ic + 1.0)))[:, None, None] + cof * (lam * (J - 1.0) - 0.75 * mu)[:, None, None]
         H = (-self.rest_volume_m3)[:, None, None] * (P @ np.transpose(self.dm_inv, (0, 2, 1)))  # nodes 1..3
@@ -169,25 +172,27 @@ def share_nodes(x: np.ndarray, contact_pos: np.ndarray, reach_m: float) -> np.nd
     return w / np.maximum(w.sum(axis=0), 1.0)
 
 
-def hertz_radius_m(load_N: float, radius_m: float, young_Pa: float, poisson: float) -> float:
-    """Hertz contact radius (m) of a sphere of ``radius_m`` pressed with ``load_N`` into a half-space of
-    modulus ``young_Pa`` and Poisson ratio ``poisson`` (the rigid side's compliance left out)."""
+def hertz_radius_m(load_N, radius_m: float, young_Pa: float, poisson: float):
+    """Hertz contact radius (m) of a sphere of ``radius_m`` pressed with ``load_N`` (a number or an array)
+    into a half-space of modulus ``young_Pa`` and Poisson ratio ``poisson`` (the rigid side's compliance
+    left out)."""
     e_star = young_Pa / (1.0 - poisson ** 2)
-    return (3.0 * max(load_N, 0.0) * radius_m / (4.0 * e_star)) ** (1.0 / 3.0)
+    return np.cbrt(3.0 * np.maximum(load_N, 0.0) * radius_m / (4.0 * e_star))
 
 
 def hertz_weights(taxel_pos: np.ndarray, taxel_frames: np.ndarray, cell_m: np.ndarray, cell_off: np.ndarray,
-                  centres: np.ndarray, normals: np.ndarray, a_m: float, min_facing: float) -> np.ndarray:
+                  centres: np.ndarray, normals: np.ndarray, a_m, min_facing: float) -> np.ndarray:
     """(C, n) Hertz pressure ``sqrt(1 - r^2/a^2)`` of each contact, averaged over each taxel's cell (points
     ``cell_off`` (Q, 2) in cell widths ``cell_m`` (n,) along the taxel's shear axes), for taxels at
     ``taxel_pos`` (n, 3) m with frames (n, 3, 3) (columns sx, sy, n); ``r`` is the distance to the contact
-    point ``centres`` (C, 3) m, and a taxel that faces the contact normal ``normals`` (C, 3) by less than
-    ``min_facing`` (cosine) gets 0."""
+    point ``centres`` (C, 3) m, ``a_m`` the radius (m; one, or (C,) per contact), and a taxel that faces
+    the contact normal ``normals`` (C, 3) by less than ``min_facing`` (cosine) gets 0."""
     off = cell_off[None, :, :] * cell_m[:, None, None]  # (n, Q, 2) m
     pts = taxel_pos[:, None, :] + off[..., :1] * taxel_frames[:, None, :, 0] + off[..., 1:] * taxel_frames[:, None, :, 1]
     d = pts[None] - centres[:, None, None, :]  # (C, n, Q, 3)
     r2 = np.einsum("cnqk,cnqk->cnq", d, d)
-    w = np.sqrt(np.maximum(1.0 - r2 / (a_m * a_m), 0.0)).mean(axis=2)
+    a2 = np.broadcast_to(np.asarray(a_m, float) ** 2, (len(centres),))[:, None, None]
+    w = np.sqrt(np.maximum(1.0 - r2 / a2, 0.0)).mean(axis=2)
     facing = normals @ taxel_frames[:, :, 2].T  # (C, n)
     return np.where(facing >= min_facing, w, 0.0)
 
