@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
-#   bash tools/policy_experiment.sh [collect|collect-recovery|train|ablations|export|tables|all]   (default: all)
+#   bash tools/policy_experiment.sh [collect|collect-recovery|collect-first|train|ablations|export|tables|all]   (default: all)
 # Seeds: training scenes from 2000, validation scenes 1000-1015 (the training configs' eval_scenes),
 # reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
 set -euo pipefail
@@ -37,6 +37,14 @@ if [[ $step == collect-recovery || $step == all ]]; then
   twin collect --out $R/short --objects stuffed_apple sponge --orientations 90 --seed-list $(seq 2000 2014) "${C[@]}"
   twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2000 2007) \
     --option attempts=3 "${C[@]}"
+fi
+if [[ $step == collect-first || $step == all ]]; then
+  # The box demonstrated by the demonstrator's first version (training/demo_first.toml), default and
+  # recovery sets, same scenes: the training configs' box source (data/sim_*/long) reads these too.
+  twin collect --out data/sim_first_demo/long --objects corrugated_box --orientations 45 90 135 \
+    --seed-list $(seq 2000 2011) --option attempts=3 --demo-config training/demo_first.toml --workers "$W"
+  twin collect --out data/sim_first_recovery/long --objects corrugated_box --orientations 45 90 135 \
+    --seed-list $(seq 2000 2039) --option attempts=3 --demo-config training/demo_first_recovery.toml --workers "$W"
 fi
 train() {  # train CONFIG [UNTIL]: one run, resumed where it stopped (default: the whole schedule)
   local run=runs/$(basename "$1" .toml) opts=()
