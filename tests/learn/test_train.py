@@ -152,9 +152,12 @@ def test_every_shipped_experiment_config_loads():
 
     demo = load_config(DemoConfig, TRAINING / "demo_recovery.toml")  # the demonstrator settings of a dataset
     assert demo.leader.noise_rad > 0
+    first = load_config(DemoConfig, TRAINING / "demo_first.toml")
+    first_rec = load_config(DemoConfig, TRAINING / "demo_first_recovery.toml")
+    assert first_rec.leader.noise_rad == demo.leader.noise_rad and first_rec.grasp == first.grasp
     kinds = {}
     for f in sorted(TRAINING.glob("*.toml")):
-        if f.name != "demo_recovery.toml":
+        if not f.name.startswith("demo_"):  # demo_*.toml: demonstrator settings, the rest training configs
             kinds[f.stem] = load_train_config(f).model.kind
     assert {kinds[f"sim_recovery_{k}"] for k in ("vit_lstm", "lstm_only", "vit_only")} == {"vit_lstm", "lstm_only",
                                                                                           "vit_only"}
