@@ -7,7 +7,7 @@ import pytest
 
 from twin.sim.objects import load_object_spec
 from twin.tactile.field import BodyRef, ContactField, FieldParams
-from twin.tactile.scenes import soft_press_rig, write_box_vtk
+from twin.tactile.scenes import measure_soft_press, soft_press_rig, write_box_vtk
 from twin.tactile.soft import SoftBodyModel, hertz_radius_m, object_model, read_vtk_tets, share_nodes
 
 LOADS_N = (1.0, 3.0, 5.0)
@@ -78,29 +78,8 @@ def test_hertz_patch_grows_with_load_and_softness():
 
 
 def _press(hand, obj_name: str, tmp_path, refine: int = 1, loads=LOADS_N, samples: int = 60) -> dict:
-    """The object pressed onto the palm with each load; the mean over ``samples`` sensor samples (every
-    5 engine steps) of: the summed taxel normal, the force on the hand along the press, the normal
-    force on the sensored links, the lit taxels and the peak taxel."""
-    rig = soft_press_rig(hand, load_object_spec(obj_name), tmp_path, refine=refine)
-    sc = rig.scene
-    field = ContactField(sc.client_id, sc.hand_id, sc.link_index, hand)
-    rig.step(120)
-    out = {k: [] for k in ("taxels_N", "hand_N", "sensored_N", "lit", "peak_N")}
-    for load in loads:
-        rig.set_load(load)
-        rig.step(240)
-        rows = []
-        for _ in range(samples):
-            rig.step(5)
-            f = field.compute([rig.ref])
-            cf = [c for c in field.soft_contact_forces(rig.ref) if c[0] == sc.hand_id]
-            rows.append((f[:, 2].sum(), sum(c[4] @ rig.normal for c in cf),
-                         sum(c[4] @ c[3] for c in cf if c[1] in field.link_taxels), (f[:, 2] > 0.01).sum(),
-                         f[:, 2].max()))
-        for k, v in zip(out, np.array(rows).mean(axis=0)):
-            out[k].append(float(v))
-    p.disconnect(physicsClientId=sc.client_id)
-    return {k: np.array(v) for k, v in out.items()}
+    """``measure_soft_press`` of the shipped object: means over ``samples`` sensor samples per load."""
+    return measure_soft_press(hand, load_object_spec(obj_name), tmp_path, loads, refine=refine, samples=samples)
 
 
 @pytest.fixture(scope="module")

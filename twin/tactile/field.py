@@ -418,6 +418,7 @@ class ContactField:
         lut = np.full(n_lut, -1, dtype=np.int64)
         lut[self.links + 1] = np.arange(len(self.links))
         self._slot_lut = lut.tolist()
+        self._slot_lut_arr = lut  # the same, for the soft path's array lookups
         self._slot_idx = [self.link_taxels[int(l)] for l in self.links]  # taxels of each slot
         self._slot_arr = np.ascontiguousarray(self.taxel_slot, dtype=np.int64)
         # cell width of each taxel: the distance to its nearest neighbour on the same module
@@ -1086,8 +1087,9 @@ class ContactField:
             return out
         body, link, pos, nrm, f = got
         fn = (f * nrm).sum(axis=1)
-        slot = np.asarray(self._slot_lut, np.int64)[np.clip(link + 1, 0, len(self._slot_lut) - 1)]
-        sel = (body == self.hand) & (fn > 0) & (slot >= 0) & (link + 1 < len(self._slot_lut))
+        lut = self._slot_lut_arr
+        slot = np.where(link + 1 < len(lut), lut[np.minimum(link + 1, len(lut) - 1)], -1)
+        sel = (body == self.hand) & (fn > 0) & (slot >= 0)
         if not sel.any():
             return out
         slot, pos, nrm, fn = slot[sel], pos[sel], nrm[sel], fn[sel]

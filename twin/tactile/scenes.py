@@ -204,7 +204,9 @@ def soft_press_rig(spec: HandSpec, obj, vtk_dir: str | Path, *, refine: int = 1,
     under a rigid plate wider than the object on a prismatic joint along the normal (the plate does not
     collide with the hand). Every force on the hand then comes through the object, so at rest the hand
     carries the plate's force. Fingers straight, thumb at its lower limit."""
-    from twin.sim.softmesh import make_tet_mesh, write_vtk
+    from dataclasses import replace
+
+    from twin.sim.softmesh import write_vtk
 
     if not obj.soft:
         raise ValueError(f"{obj.name}: not a soft object")
@@ -214,7 +216,7 @@ def soft_press_rig(spec: HandSpec, obj, vtk_dir: str | Path, *, refine: int = 1,
     cid = scene.client_id
     sp = obj.soft_params
     grid = tuple(int((g - 1) * refine + 1) for g in sp.grid)
-    mesh = make_tet_mesh("ellipsoid" if obj.shape == "sphere" else obj.shape, tuple(obj.size_m), grid)
+    mesh = replace(obj, soft_params=replace(sp, grid=grid)).tet_mesh()  # the world's mesh, refined
     vtk = write_vtk(Path(vtk_dir) / f"{obj.name}_{'x'.join(map(str, grid))}.vtk", mesh)
     lay = spec.layout
     idx = np.flatnonzero(lay.link == "palm_link")
@@ -260,3 +262,40 @@ def soft_press_rig(spec: HandSpec, obj, vtk_dir: str | Path, *, refine: int = 1,
         for il in (-1, 0):
             p.setCollisionFilterPair(ind, scene.hand_id, il, link, 0, physicsClientId=cid)
     return SoftPress(scene, BodyRef(bid, True, float(obj.friction), model), ind, n)
+
+
+def measure_soft_press(spec: HandSpec, obj, vtk_dir: str | Path, loads_N=(1.0, 3.0, 5.0), *, refine: int = 1,
+                       samples: int = 60) -> dict[str, np.ndarray]:
+    """``obj`` (an ``ObjectSpec``) pressed onto the hand by :func:`soft_press_rig` with each load in turn:
+    120 engine steps at rest, then per load 240 steps to settle and ``samples`` field samples 5 steps
+    apart. Per load (arrays (len(loads_N),)): the mean and standard deviation of the summed taxel normal
+    (``taxels_N``, ``taxels_sd_N``), the mean force the hand receives along the press (``hand_N``) and the
+    normal force on its sensored links (``sensored_N``), both from the mesh, the lit taxels (> 0.01 N,
+    ``lit``) and the peak taxel (``peak_N``)."""
+    from twin.tactile.field import ContactField
+
+    rig = soft_press_rig(spec, obj, vtk_dir, refine=refine)
+    sc = rig.scene
+    field = ContactField(sc.client_id, sc.hand_id, sc.link_index, spec)
+    rig.step(120)
+    keys = ("taxels_N", "taxels_sd_N", "hand_N", "sensored_N", "lit", "peak_N")
+    out: dict[str, list] = {k: [] for k in keys}
+    try:
+        for load in loads_N:
+            rig.set_load(load)
+            rig.step(240)
+            rows = []
+            for _ in range(samples):
+                rig.step(5)
+                f = field.compute([rig.ref])
+                cf = [c for c in field.soft_contact_forces(rig.ref) if c[0] == sc.hand_id]
+                rows.append((f[:, 2].sum(), sum(c[4] @ rig.normal for c in cf),
+                             sum(c[4] @ c[3] for c in cf if c[1] in field.link_taxels), (f[:, 2] > 0.01).sum(),
+                             f[:, 2].max()))
+            r = np.array(rows)
+            mean = r.mean(axis=0)
+            for k, v in zip(keys, (mean[0], r[:, 0].std(), *mean[1:])):
+                out[k].append(float(v))
+    finally:
+        p.disconnect(physicsClientId=sc.client_id)
+    return {k: np.array(v) for k, v in out.items()}

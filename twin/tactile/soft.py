@@ -106,11 +106,8 @@ class SoftBodyModel:
         H = (-self.rest_volume_m3)[:, None, None] * (P @ np.transpose(self.dm_inv, (0, 2, 1)))  # nodes 1..3
         per = np.concatenate([-H.sum(axis=2, keepdims=True), H], axis=2).transpose(0, 2, 1)  # (T, 4, 3)
         flat = per.reshape(-1, 3)
-        return np.stack([np.bincount(self._scatter, flat[:, k], self.n_nodes) for k in range(3)], axis=1)
-
-    @property
-    def _scatter(self) -> np.ndarray:
-        return self.tets.reshape(-1)
+        node = t.reshape(-1)
+        return np.stack([np.bincount(node, flat[:, k], self.n_nodes) for k in range(3)], axis=1)
 
     def energy_J(self, x: np.ndarray) -> float:
         """Elastic energy (J) of the nodes ``x`` (M, 3) m (``node_forces`` is minus its gradient)."""
