@@ -264,3 +264,33 @@ def test_compiled_soft_field_equals_reference(hand, tmp_path):
         loaded += int(want[:, 2].sum() > 1e-3)
     p.disconnect(physicsClientId=cid)
     assert loaded > 6
+
+
+def test_compiled_soft_field_equals_reference_in_a_grasp():
+    """The sponge trial: the demonstrator drags and pinches the FEM sponge, several links and contacts at
+    once, the table under it; the compiled field equals the NumPy reference's on every tick to 1e-9 N,
+    and it is zero while the sponge touches only the table."""
+    from twin.backends import make_backend
+    from twin.orchestrate.tasks import make_controller
+
+    with make_backend("sim") as b:
+        obs = b.reset(seed=3, scene="sponge")
+        ctrl = make_controller("demo", b.spec)
+        ctrl.reset(b.metadata())
+        w, fast = b.world, b.sensor.field
+        slow = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, fast.params, compiled=False)
+        assert fast.compiled
+        bodies = b.sensor._bodies()
+        assert sum(r.is_soft for r in bodies) == 1  # the sponge (and the rigid table)
+        idle = links = 0
+        for _ in range(260):
+            b.command(ctrl.act(obs))
+            for _ in range(w.substeps_per_tick):
+                w.step_physics()
+            got, want = fast.compute(bodies), slow.compute(bodies)
+            np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
+            if not want.any():
+                idle += 1
+            links = max(links, len({int(s) for s in fast.taxel_slot[want[:, 2] > 1e-3]}))
+            obs = b.observe()
+    assert idle > 20 and links >= 3

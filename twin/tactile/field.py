@@ -420,6 +420,14 @@ class ContactField:
         self._slot_lut = lut.tolist()
         self._slot_lut_arr = lut  # the same, for the soft path's array lookups
         self._slot_idx = [self.link_taxels[int(l)] for l in self.links]  # taxels of each slot
+        # the same for the compiled soft path: slot s's taxels at _slot_taxels[_slot_start[s]:_slot_start[s + 1]],
+        # its spread matrix (row-major) from _spread_start[s] in _spread_flat
+        sizes = np.array([len(i) for i in self._slot_idx], np.int64)
+        self._slot_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._slot_taxels = np.ascontiguousarray(np.concatenate(self._slot_idx), dtype=np.int64)
+        self._spread_start = np.concatenate([[0], np.cumsum(sizes ** 2)]).astype(np.int64)
+        self._spread_flat = np.ascontiguousarray(np.concatenate(
+            [self.spread[int(l)].reshape(-1) for l in self.links]))
         self._slot_arr = np.ascontiguousarray(self.taxel_slot, dtype=np.int64)
         # cell width of each taxel: the distance to its nearest neighbour on the same module
         same = lay.module_id[:, None] == lay.module_id[None, :]
@@ -1064,22 +1072,30 @@ class ContactField:
         x = self._nodes(b.body_id)
         if len(x) != model.n_nodes:
             raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {model.n_nodes}")
-        if self._gravity is None:
-            prm = p.getPhysicsEngineParameters(physicsClientId=self.cid)
-            self._gravity = np.array([prm["gravityAccelerationX"], prm["gravityAccelerationY"],
-                                      prm["gravityAccelerationZ"]])
-        u = model.external_forces(x, self._gravity)
+        u = model.external_forces(x, self._gravity_m_s2())
         ids = np.array([(cp[2], cp[4]) for cp in cps], np.int64)
         geo = np.array([cp[6] + cp[7] for cp in cps])  # (C, 6): position on the other body, normal
         pos = geo[:, :3]
         force = share_nodes(x, pos, self.params.soft_reach_edges * model.edge_m) @ u  # (C, 3)
         return ids[:, 0], ids[:, 1], pos, geo[:, 3:], force
 
+    def _gravity_m_s2(self) -> np.ndarray:
+        """The world's gravity (3,) m/s^2 (read once, at the first soft sample after :meth:`reset`)."""
+        if self._gravity is None:
+            prm = p.getPhysicsEngineParameters(physicsClientId=self.cid)
+            self._gravity = np.array([prm["gravityAccelerationX"], prm["gravityAccelerationY"],
+                                      prm["gravityAccelerationZ"]])
+        return self._gravity
+
     def _soft_field(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray) -> np.ndarray:
         """Soft body: (368, 3) N (x, y shear; z normal) from its contact forces on the hand's sensored links.
 
         All of the body's hand contacts in one pass: each contact's Hertz weights over the taxels of its
-        link (radius from its link's load), normalised per contact; then the skin spread per link."""
+        link (radius from its link's load), normalised per contact; then the skin spread per link. With
+        the compiled kernels, one call of :func:`kernels.soft_field` (the same computation), and nothing
+        beyond the contact query while the body touches no sensored link."""
+        if self.compiled:
+            return self._soft_field_compiled(b, P, Fr)
         prm = self.params
         out = np.zeros((self.n, 3))
         got = self._soft_contacts(b)
@@ -1121,3 +1137,27 @@ class ContactField:
         out[cat, 1] = (shear * Fr[cat, :, 1]).sum(axis=1)
         out[cat, 2] = load
         return out
+
+    def _soft_field_compiled(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray) -> np.ndarray:
+        """:meth:`_soft_field` through :func:`kernels.soft_field`."""
+        model = b.model
+        if model is None:
+            raise ValueError(f"soft body {b.body_id}: no SoftBodyModel (BodyRef.model) to read its contact forces")
+        cps = p.getContactPoints(bodyA=b.body_id, physicsClientId=self.cid)
+        lut = self._slot_lut
+        cslot = np.array([lut[cp[4] + 1] if cp[2] == self.hand and cp[4] + 1 < len(lut) else -1 for cp in cps],
+                         np.int64)
+        if not (cslot >= 0).any():
+            return np.zeros((self.n, 3))
+        x = self._nodes(b.body_id)
+        if len(x) != model.n_nodes:
+            raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {model.n_nodes}")
+        geo = np.array([cp[6] + cp[7] for cp in cps])  # (C, 6): position on the other body, normal
+        prm = self.params
+        mat = np.array([model.mu_Pa, model.lambda_Pa, model.node_mass_kg, *self._gravity_m_s2(),
+                        prm.soft_reach_edges * model.edge_m, model.young_Pa, model.poisson, prm.fallback_radius_m,
+                        prm.soft_patch_edges * model.edge_m, prm.soft_min_facing, b.friction])
+        return kernels.soft_field(x, model.tets, model.dm_inv, model.rest_volume_m3, mat,
+                                  np.ascontiguousarray(geo[:, :3]), np.ascontiguousarray(geo[:, 3:]), cslot, P, Fr,
+                                  self.cell_m, self._cell_off, self._slot_start, self._slot_taxels,
+                                  self._spread_flat, self._spread_start, self.taxel_friction)

@@ -14,6 +14,8 @@ against:
   rounding and the reading in newtons.
 * :func:`rigid_sample` - both in one call (a compiled call costs microseconds right after a physics
   step, mostly in passing its arguments).
+* :func:`soft_field` - one soft (FEM) body's field: the elastic node forces of its deformed mesh, their
+  share per contact point, the Hertz patches on the contacted links, the skin spread and the friction cap.
 
 The kernels are plain loops in IEEE double precision (no ``fastmath``): they reproduce the
 reference to rounding (sums are taken in another order than NumPy's BLAS and pairwise
@@ -516,6 +518,159 @@ def taxel_poses(lp: np.ndarray, slot: np.ndarray, local: np.ndarray, P: np.ndarr
                     Fr[i, a, c - 1] = v
 
 
+@_jit
+def soft_field(x: np.ndarray, tets: np.ndarray, dm_inv: np.ndarray, vol: np.ndarray, mat: np.ndarray,
+               cpos: np.ndarray, cnrm: np.ndarray, cslot: np.ndarray, P: np.ndarray, Fr: np.ndarray,
+               cell_m: np.ndarray, cell_off: np.ndarray, slot_start: np.ndarray, slot_taxels: np.ndarray,
+               spread: np.ndarray, spread_start: np.ndarray, taxel_mu: np.ndarray) -> np.ndarray:
+    """One soft body's field (368, 3) N (x, y shear; z normal), as
+    :meth:`twin.tactile.field.ContactField._soft_field` computes it (see :mod:`twin.tactile.soft`).
+
+    ``x`` (M, 3) m the deformed nodes; ``tets`` (T, 4), ``dm_inv`` (T, 3, 3), ``vol`` (T,) m^3 the rest
+    mesh; ``mat`` (13,): mu Pa, lambda Pa, node mass kg, gravity (3) m/s^2, node reach m, Young's modulus
+    Pa, Poisson ratio, link surface radius m, patch floor m, minimum facing cosine, friction of the
+    object; ``cpos`` (C, 3) m, ``cnrm`` (C, 3) the engine's contact points and normals (towards the
+    body), ``cslot`` (C,) the sensored slot each touches (-1: not the hand's, or not sensored);
+    ``P`` (n, 3) m, ``Fr`` (n, 3, 3) the taxels' world poses, ``cell_m`` (n,) m their cell widths,
+    ``cell_off`` (Q, 2) the cell points; ``slot_taxels`` the taxels of slot s at
+    ``slot_start[s]:slot_start[s + 1]``, ``spread`` the slots' row-major spread matrices from
+    ``spread_start[s]``; ``taxel_mu`` (n,) the skin friction.
+    """
+    n = P.shape[0]
+    out = np.zeros((n, 3))
+    C = cpos.shape[0]
+    M = x.shape[0]
+    mu, lam, m_node, reach = mat[0], mat[1], mat[2], mat[6]
+    # elastic node forces (Bullet's stable Neo-Hookean), then u = -f_el - m g
+    f = np.zeros((M, 3))
+    for t in range(tets.shape[0]):
+        i0 = tets[t, 0]
+        Ds = np.empty((3, 3))
+        for a in range(3):
+            for k in range(3):
+                Ds[a, k] = x[tets[t, k + 1], a] - x[i0, a]
+        F = np.zeros((3, 3))
+        for a in range(3):
+            for b in range(3):
+                F[a, b] = Ds[a, 0] * dm_inv[t, 0, b] + Ds[a, 1] * dm_inv[t, 1, b] + Ds[a, 2] * dm_inv[t, 2, b]
+        ic = 0.0
+        for a in range(3):
+            for b in range(3):
+                ic += F[a, b] * F[a, b]
+        fa, fb, fc, fd, fe, fg, fh, fi, fk = F[0, 0], F[0, 1], F[0, 2], F[1, 0], F[1, 1], F[1, 2], F[2, 0], F[2, 1], F[2, 2]
+        cof = np.empty((3, 3))
+        cof[0, 0], cof[0, 1], cof[0, 2] = fe * fk - fg * fi, fg * fh - fd * fk, fd * fi - fe * fh
+        cof[1, 0], cof[1, 1], cof[1, 2] = fc * fi - fb * fk, fa * fk - fc * fh, fb * fh - fa * fi
+        cof[2, 0], cof[2, 1], cof[2, 2] = fb * fg - fc * fe, fc * fd - fa * fg, fa * fe - fb * fd
+        J = fa * cof[0, 0] + fb * cof[0, 1] + fc * cof[0, 2]
+        s1 = mu * (1.0 - 1.0 / (ic + 1.0))
+        s2 = lam * (J - 1.0) - 0.75 * mu
+        for a in range(3):
+            h = np.zeros(3)
+            for k in range(3):  # H[a, k] = -V0 sum_b P[a, b] dm_inv[k, b]: the force on node k + 1
+                acc = 0.0
+                for b in range(3):
+                    acc += (F[a, b] * s1 + cof[a, b] * s2) * dm_inv[t, k, b]
+                h[k] = -vol[t] * acc
+                f[tets[t, k + 1], a] += h[k]
+            f[i0, a] += -(h[0] + h[1] + h[2])
+    # each node's external force goes to its nearest contact point (split among equally near ones)
+    force = np.zeros((C, 3))
+    d = np.empty(C)
+    for m in range(M):
+        dmin = np.inf
+        for c in range(C):
+            dx, dy, dz = x[m, 0] - cpos[c, 0], x[m, 1] - cpos[c, 1], x[m, 2] - cpos[c, 2]
+            d[c] = np.sqrt(dx * dx + dy * dy + dz * dz)
+            dmin = min(dmin, d[c])
+        if not dmin < reach:
+            continue
+        cnt = 0
+        for c in range(C):
+            if d[c] <= dmin + 1e-4:
+                cnt += 1
+        for c in range(C):
+            if d[c] <= dmin + 1e-4:
+                for a in range(3):
+                    force[c, a] += (-f[m, a] - m_node * mat[3 + a]) / cnt
+    # the hand's loaded contacts, their links' loads and Hertz radii
+    L = slot_start.shape[0] - 1
+    fn = np.zeros(C)
+    total = np.zeros(L)
+    for c in range(C):
+        if cslot[c] >= 0:
+            fn[c] = force[c, 0] * cnrm[c, 0] + force[c, 1] * cnrm[c, 1] + force[c, 2] * cnrm[c, 2]
+            if fn[c] > 0:
+                total[cslot[c]] += fn[c]
+    e_star = mat[7] / (1.0 - mat[8] * mat[8])
+    load = np.zeros(n)
+    shear = np.zeros((n, 3))
+    Q = cell_off.shape[0]
+    w = np.empty(n)
+    for c in range(C):
+        s = cslot[c]
+        if s < 0 or not fn[c] > 0:
+            continue
+        ah = np.cbrt(3.0 * max(total[s], 0.0) * mat[9] / (4.0 * e_star))
+        a2 = ah * ah + mat[10] * mat[10]  # hypot(Hertz radius, patch floor) squared
+        wsum = 0.0
+        for j in range(slot_start[s], slot_start[s + 1]):
+            t = slot_taxels[j]
+            facing = cnrm[c, 0] * Fr[t, 0, 2] + cnrm[c, 1] * Fr[t, 1, 2] + cnrm[c, 2] * Fr[t, 2, 2]
+            acc = 0.0
+            if facing >= mat[11]:
+                for q in range(Q):
+                    u0, u1 = cell_off[q, 0] * cell_m[t], cell_off[q, 1] * cell_m[t]
+                    r2 = 0.0
+                    for a in range(3):
+                        dd = P[t, a] + u0 * Fr[t, a, 0] + u1 * Fr[t, a, 1] - cpos[c, a]
+                        r2 += dd * dd
+                    acc += np.sqrt(max(1.0 - r2 / a2, 0.0))
+                acc /= Q
+            w[t] = acc
+            wsum += acc
+        if not wsum > 0:
+            continue
+        ft = np.empty(3)
+        for a in range(3):
+            ft[a] = force[c, a] - fn[c] * cnrm[c, a]
+        for j in range(slot_start[s], slot_start[s + 1]):
+            t = slot_taxels[j]
+            wt = w[t] / wsum
+            load[t] += fn[c] * wt
+            for a in range(3):
+                shear[t, a] -= wt * ft[a]
+    # the skin spread per contacted link, the normal part of the shear removed, the friction cap
+    for s in range(L):
+        if not total[s] > 0:
+            continue
+        k0, k1 = slot_start[s], slot_start[s + 1]
+        k = k1 - k0
+        g0 = spread_start[s]
+        sl = np.zeros(k)
+        ss = np.zeros((k, 3))
+        for i in range(k):
+            for j in range(k):
+                gij = spread[g0 + i * k + j]
+                if gij != 0.0:
+                    tj = slot_taxels[k0 + j]
+                    sl[i] += gij * load[tj]
+                    for a in range(3):
+                        ss[i, a] += gij * shear[tj, a]
+        for i in range(k):
+            t = slot_taxels[k0 + i]
+            nz = ss[i, 0] * Fr[t, 0, 2] + ss[i, 1] * Fr[t, 1, 2] + ss[i, 2] * Fr[t, 2, 2]
+            for a in range(3):
+                ss[i, a] -= nz * Fr[t, a, 2]
+            lim = mat[12] * taxel_mu[t] * sl[i]
+            mag = np.sqrt(ss[i, 0] ** 2 + ss[i, 1] ** 2 + ss[i, 2] ** 2)
+            sc = lim / max(mag, 1e-15) if mag > lim else 1.0
+            for b in range(2):
+                out[t, b] = sc * (ss[i, 0] * Fr[t, 0, b] + ss[i, 1] * Fr[t, 1, b] + ss[i, 2] * Fr[t, 2, b])
+            out[t, 2] = sl[i]
+    return out
+
+
 def warm_up() -> float:
     """Compile (or load from the on-disk cache) the kernels on tiny inputs; returns the seconds it took
     (the first call of a process; later calls return at once). A compilation (no cache yet) says so on
@@ -543,6 +698,11 @@ def warm_up() -> float:
     taxel_poses(q, np.zeros(1, np.int64), np.zeros((1, 3, 4)), np.zeros((1, 3)), np.zeros((1, 3, 3)))
     b2 = np.zeros((1, 3))
     predict_block(np.zeros((1, 3), np.uint16), b2, b2.copy(), b2.copy(), 0, z, 1.0, z, z, z, z, True)
+    tet = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    one = np.array([0, 1], np.int64)
+    soft_field(tet, np.array([[0, 1, 2, 3]], np.int64), np.eye(3)[None], np.array([1.0 / 6.0]), np.ones(13),
+               np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.zeros(1, np.int64), np.zeros((1, 3)),
+               np.eye(3)[None], np.ones(1), np.zeros((1, 2)), one, np.zeros(1, np.int64), np.ones(1), one, np.ones(1))
     _WARM = True
     dt = time.perf_counter() - t0
     if dt > 3.0:
