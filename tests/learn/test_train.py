@@ -75,6 +75,39 @@ def test_resume_continues(trained_run, tmp_path):
         raise AssertionError("a fresh run over an existing one must refuse")
 
 
+def test_init_from_starts_at_the_checkpoint_with_its_normaliser(trained_run, tmp_path, trial_dirs):
+    """--init: the run starts from the checkpoint's weights and keeps its model config and normaliser
+    (fresh optimiser and schedule); the config records it; a model of another kind is one clear error."""
+    from twin.cli import main
+
+    src = trained_run.out_dir / "last.pt"
+    cfg = TrainConfig()
+    cfg.data.sources = [SourceConfig(path=str(trial_dirs["sim"]), weight=1.0, name="sim")]  # other data
+    cfg.data.val_fraction = 0.0
+    cfg.model.hidden = 64  # replaced by the checkpoint's model config
+    cfg.optim = OptimConfig(steps=1, batch_size=2, lr=1e-30, min_lr=1e-30, warmup_steps=0, log_every=1, val_every=0, ckpt_every=0,
+                            device="cpu")
+    res = train(cfg, out_dir=tmp_path / "tuned", init_from=src, progress=False, tensorboard=False)
+    start = torch.load(src, weights_only=True)["model"]
+    tuned = torch.load(res.last, weights_only=True)
+    assert tuned["step"] == 1  # a schedule of its own: lr 1e-30 leaves the weights where they started
+    for k in start:
+        torch.testing.assert_close(tuned["model"][k], start[k], rtol=0, atol=1e-20)
+    for name in ("normalizer.json", "model.json"):
+        assert (res.out_dir / name).read_text() == (trained_run.out_dir / name).read_text(), name
+    assert load_config(TrainConfig, res.out_dir / "config.toml").init_from == str(src)
+
+    cfg.model.kind = "lstm_only"
+    try:
+        train(cfg, out_dir=tmp_path / "other", init_from=src, progress=False, tensorboard=False)
+    except ValueError as exc:
+        assert "kind" in str(exc) and str(src) in str(exc)
+    else:
+        raise AssertionError("a checkpoint of another model kind must be refused")
+    assert main(["train", "--config", str(res.out_dir / "config.toml"), "--out", str(tmp_path / "cli"),
+                 "--init", str(tmp_path / "missing.pt"), "--no-progress"]) == 2
+
+
 def test_chunks_until_a_step_equal_one_run(tmp_path, trial_dirs):
     """--until stops a chunk on the full schedule; resumed chunks give the weights of one run."""
     def cfg() -> TrainConfig:

@@ -18,6 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--until", type=number_in(int, 1), default=None, metavar="STEP",
                    help="stop after this step of the schedule (a chunk; continue later with --resume)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from this checkpoint's weights, model config and normaliser, with a fresh optimiser "
+                        "and schedule (fine-tuning; overrides init_from)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_train)
 
@@ -56,7 +59,8 @@ def _train(args: argparse.Namespace) -> int:
         raise UsageError("--config", str(exc)) from None
     try:
         res = train(cfg, out_dir=args.out, device=args.device, steps=args.steps, resume=args.resume,
-                    progress=not args.no_progress, sim_evaluator=evaluate_in_sim, until=args.until)
+                    progress=not args.no_progress, sim_evaluator=evaluate_in_sim, until=args.until,
+                    init_from=args.init)
     except (FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"twin train: {exc}", file=sys.stderr)
         return 2

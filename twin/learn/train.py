@@ -15,6 +15,10 @@ and gradient-norm clipping (``optim.grad_clip_norm``).
   contiguous share of ``batch_size / N``; gradients are averaged over the processes (``torch.distributed``,
   gloo on CPU, nccl on CUDA with one GPU per process = ``LOCAL_RANK``), which equals one process on the
   whole batch. Rank 0 alone validates, evaluates in the sim and writes the outputs.
+* Fine-tuning (``init_from = "CKPT.pt"``, or ``twin train --init CKPT.pt``): the run starts from that
+  checkpoint's weights, with its model config and its normaliser (so the weights keep their meaning),
+  and a fresh optimiser and schedule; ``model.kind`` must match. E.g. a sim-trained policy tuned on real
+  trials, or with the closed-loop ratio.
 * Checkpoint selection: ``best.pt`` = lowest validation loss per step, or, with ``eval_every_steps > 0``
   and ``eval_scenes``, the best closed-loop success rate of the policy in the sim on those scenes (ties:
   lowest validation loss), evaluated every ``eval_every_steps`` steps and at the end.
@@ -43,8 +47,8 @@ from tqdm import tqdm
 
 from twin.config import config_to_dict, load_config, save_config
 from twin.hand import load_hand
-from twin.learn.checkpoint import (NORMALIZER_JSON, load_model_config, read_checkpoint, save_checkpoint,
-                                   save_model_config)
+from twin.learn.checkpoint import (NORMALIZER_JSON, load_model_config, load_trained, read_checkpoint,
+                                   save_checkpoint, save_model_config)
 from twin.learn.data import Batch, DataConfig, MixedDataset, TrialSequence, collate, load_mixed
 from twin.learn.loss import MODALITIES, LossTerms, sequence_loss
 from twin.learn.model import ModelConfig, TactileModel, parameter_counts
@@ -129,6 +133,7 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     normalizer_min_range: dict[str, float] = field(default_factory=dict)  # override per modality
+    init_from: str = ""  # a checkpoint (.pt with model.json, normalizer.json beside it) to start from ("" = none)
 
     def validate(self) -> None:
         if not self.out_dir:
@@ -401,12 +406,15 @@ def _check_eval_scenes(scenes: list[EvalScene]) -> None:
 def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device: str | None = None,
           steps: int | None = None, resume: bool = False, progress: bool = True, tensorboard: bool = True,
           config_path: str | None = None, sim_evaluator: SimEvaluator | None = None,
-          until: int | None = None) -> TrainResult:
+          until: int | None = None, init_from: str | os.PathLike | None = None) -> TrainResult:
     """Train ``cfg`` (overrides: ``out_dir``, ``device``, ``steps``); ``resume`` continues from last.pt.
 
     ``until``: stop after this step of the ``steps``-long schedule (one chunk of a long run: the
     learning rate follows the whole schedule, the chunk ends with a validation, or the sim evaluation,
     and last.pt; a later call with ``resume`` continues it).
+
+    ``init_from`` (overrides ``cfg.init_from``): start from this checkpoint's weights, model config and
+    normaliser, with a fresh optimiser and schedule (ignored when resuming: last.pt has the weights).
 
     ``sim_evaluator`` runs the closed-loop evaluation on ``cfg.eval_scenes`` (needed when the config has
     eval scenes; the training loop itself never runs the sim).
@@ -421,6 +429,8 @@ def train(cfg: TrainConfig, *, out_dir: str | os.PathLike | None = None, device:
         oc.steps = int(steps)
     if device is not None:
         oc.device = device
+    if init_from is not None:
+        cfg.init_from = str(init_from)
     out = Path(cfg.out_dir)
     dist_info, dev = init_distributed(oc.device)
     try:
@@ -460,6 +470,12 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         blob = read_checkpoint(last_path)
         norm = Normalizer.load(out / NORMALIZER_JSON)
         cfg.model = load_model_config(out)
+    elif cfg.init_from:
+        init_model, norm, _ = load_trained(cfg.init_from)
+        if init_model.cfg.kind != cfg.model.kind:
+            raise ValueError(f"{cfg.init_from}: field 'kind' is {init_model.cfg.kind!r}, the config's model.kind "
+                             f"is {cfg.model.kind!r}")
+        cfg.model = init_model.cfg
     else:
         norm = fit_normalizer(ds.training_sequences(), cfg.normalizer_min_range)
         cfg.model.alive = [bool(a) for a in spec.tokens.alive]
@@ -476,6 +492,8 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     rng = np.random.default_rng(oc.seed)
     step, best_val, best_success = 0, math.inf, -1.0
+    if blob is None and cfg.init_from:
+        model.load_state_dict(init_model.state_dict())
     if blob is not None:
         model.load_state_dict(blob["model"])
         if blob["optimizer"]:
