@@ -2,6 +2,7 @@
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
 #   bash tools/policy_experiment.sh [collect|collect-recovery|collect-first|train|ablations|export|tables|all]   (default: all)
+#   bash tools/policy_experiment.sh longer|closed-loop   (the comparisons of docs/results/policy.md; not in all)
 # Seeds: training scenes from 2000, validation scenes 1000-1015 (the training configs' eval_scenes),
 # reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
 set -euo pipefail
@@ -59,6 +60,14 @@ fi
 if [[ $step == ablations || $step == all ]]; then
   train training/sim_recovery_lstm_only.toml
   train training/sim_recovery_vit_only.toml
+fi
+if [[ $step == longer ]]; then  # the shipped recipe on a 2400-step schedule
+  run=runs/sim_recovery_vit_lstm_2400 opts=()
+  [[ -f $run/last.pt ]] && opts=(--resume)
+  twin train --config "$CONFIG" --steps 2400 --out "$run" "${opts[@]}"
+fi
+if [[ $step == closed-loop ]]; then  # 60 steps from the shipped policy with the run-time input mixing
+  train training/sim_recovery_vit_lstm_closed_loop.toml
 fi
 if [[ $step == export || $step == all ]]; then
   twin export-policy "$RUN/best.pt" --out policies/vit_lstm_sim \
