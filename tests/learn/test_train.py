@@ -85,8 +85,8 @@ def test_init_from_starts_at_the_checkpoint_with_its_normaliser(trained_run, tmp
     cfg.data.sources = [SourceConfig(path=str(trial_dirs["sim"]), weight=1.0, name="sim")]  # other data
     cfg.data.val_fraction = 0.0
     cfg.model.hidden = 64  # replaced by the checkpoint's model config
-    cfg.optim = OptimConfig(steps=1, batch_size=2, lr=1e-30, min_lr=1e-30, warmup_steps=0, log_every=1, val_every=0, ckpt_every=0,
-                            device="cpu")
+    cfg.optim = OptimConfig(steps=1, batch_size=2, lr=1e-30, min_lr=1e-30, warmup_steps=0, log_every=1, val_every=0,
+                            ckpt_every=0, device="cpu")
     res = train(cfg, out_dir=tmp_path / "tuned", init_from=src, progress=False, tensorboard=False)
     start = torch.load(src, weights_only=True)["model"]
     tuned = torch.load(res.last, weights_only=True)

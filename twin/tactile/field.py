@@ -1063,21 +1063,40 @@ class ContactField:
     def _soft_contacts(self, b: BodyRef) -> tuple[np.ndarray, ...] | None:
         """:meth:`soft_contact_forces` as arrays: body (C,), link (C,), position (C, 3) m, normal (C, 3),
         force (C, 3) N; None without contacts."""
-        model = b.model
-        if model is None:
+        got = self._soft_query(b)
+        if got is None:
+            return None
+        body, link, pos, nrm = got
+        x = self._soft_nodes(b)
+        u = b.model.external_forces(x, self._gravity_m_s2())
+        force = share_nodes(x, pos, self.params.soft_reach_edges * b.model.edge_m) @ u  # (C, 3)
+        return body, link, pos, nrm, force
+
+    def _soft_query(self, b: BodyRef) -> tuple[np.ndarray, ...] | None:
+        """The soft body's engine contact points: body (C,), link (C,) of the other side, position on it
+        (C, 3) m, normal towards the soft body (C, 3); None without contacts. A body without a
+        :class:`SoftBodyModel` is an error."""
+        if b.model is None:
             raise ValueError(f"soft body {b.body_id}: no SoftBodyModel (BodyRef.model) to read its contact forces")
         cps = p.getContactPoints(bodyA=b.body_id, physicsClientId=self.cid)
         if not cps:
             return None
-        x = self._nodes(b.body_id)
-        if len(x) != model.n_nodes:
-            raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {model.n_nodes}")
-        u = model.external_forces(x, self._gravity_m_s2())
         ids = np.array([(cp[2], cp[4]) for cp in cps], np.int64)
         geo = np.array([cp[6] + cp[7] for cp in cps])  # (C, 6): position on the other body, normal
-        pos = geo[:, :3]
-        force = share_nodes(x, pos, self.params.soft_reach_edges * model.edge_m) @ u  # (C, 3)
-        return ids[:, 0], ids[:, 1], pos, geo[:, 3:], force
+        return ids[:, 0], ids[:, 1], np.ascontiguousarray(geo[:, :3]), np.ascontiguousarray(geo[:, 3:])
+
+    def _soft_nodes(self, b: BodyRef) -> np.ndarray:
+        """The soft body's deformed mesh nodes (M, 3) m, checked against its model's node count."""
+        x = self._nodes(b.body_id)
+        if len(x) != b.model.n_nodes:
+            raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {b.model.n_nodes}")
+        return x
+
+    def _hand_slots(self, body: np.ndarray, link: np.ndarray) -> np.ndarray:
+        """(C,) the sensored slot of each contact's (body, link), -1 where it is not a sensored hand link."""
+        lut = self._slot_lut_arr
+        slot = np.where(link + 1 < len(lut), lut[np.minimum(link + 1, len(lut) - 1)], -1)
+        return np.where(body == self.hand, slot, -1)
 
     def _gravity_m_s2(self) -> np.ndarray:
         """The world's gravity (3,) m/s^2 (read once, at the first soft sample after :meth:`reset`)."""
@@ -1103,9 +1122,8 @@ class ContactField:
             return out
         body, link, pos, nrm, f = got
         fn = (f * nrm).sum(axis=1)
-        lut = self._slot_lut_arr
-        slot = np.where(link + 1 < len(lut), lut[np.minimum(link + 1, len(lut) - 1)], -1)
-        sel = (body == self.hand) & (fn > 0) & (slot >= 0)
+        slot = self._hand_slots(body, link)
+        sel = (fn > 0) & (slot >= 0)
         if not sel.any():
             return out
         slot, pos, nrm, fn = slot[sel], pos[sel], nrm[sel], fn[sel]
@@ -1140,24 +1158,20 @@ class ContactField:
 
     def _soft_field_compiled(self, b: BodyRef, P: np.ndarray, Fr: np.ndarray) -> np.ndarray:
         """:meth:`_soft_field` through :func:`kernels.soft_field`."""
-        model = b.model
-        if model is None:
-            raise ValueError(f"soft body {b.body_id}: no SoftBodyModel (BodyRef.model) to read its contact forces")
-        cps = p.getContactPoints(bodyA=b.body_id, physicsClientId=self.cid)
-        lut = self._slot_lut
-        cslot = np.array([lut[cp[4] + 1] if cp[2] == self.hand and cp[4] + 1 < len(lut) else -1 for cp in cps],
-                         np.int64)
+        got = self._soft_query(b)
+        if got is None:
+            return np.zeros((self.n, 3))
+        body, link, pos, nrm = got
+        cslot = self._hand_slots(body, link)
         if not (cslot >= 0).any():
             return np.zeros((self.n, 3))
-        x = self._nodes(b.body_id)
-        if len(x) != model.n_nodes:
-            raise ValueError(f"soft body {b.body_id}: {len(x)} mesh nodes, its SoftBodyModel has {model.n_nodes}")
-        geo = np.array([cp[6] + cp[7] for cp in cps])  # (C, 6): position on the other body, normal
+        x = self._soft_nodes(b)
+        model = b.model
         prm = self.params
         mat = np.array([model.mu_Pa, model.lambda_Pa, model.node_mass_kg, *self._gravity_m_s2(),
                         prm.soft_reach_edges * model.edge_m, model.young_Pa, model.poisson, prm.fallback_radius_m,
                         prm.soft_patch_edges * model.edge_m, prm.soft_min_facing, b.friction])
         return kernels.soft_field(x, model.tets, model.dm_inv, model.rest_volume_m3, mat,
-                                  np.ascontiguousarray(geo[:, :3]), np.ascontiguousarray(geo[:, 3:]), cslot, P, Fr,
+                                  pos, nrm, cslot, P, Fr,
                                   self.cell_m, self._cell_off, self._slot_start, self._slot_taxels,
                                   self._spread_flat, self._spread_start, self.taxel_friction)

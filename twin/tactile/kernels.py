@@ -543,13 +543,15 @@ def soft_field(x: np.ndarray, tets: np.ndarray, dm_inv: np.ndarray, vol: np.ndar
     mu, lam, m_node, reach = mat[0], mat[1], mat[2], mat[6]
     # elastic node forces (Bullet's stable Neo-Hookean), then u = -f_el - m g
     f = np.zeros((M, 3))
+    Ds = np.empty((3, 3))
+    F = np.empty((3, 3))
+    cof = np.empty((3, 3))
+    h = np.empty(3)
     for t in range(tets.shape[0]):
         i0 = tets[t, 0]
-        Ds = np.empty((3, 3))
         for a in range(3):
             for k in range(3):
                 Ds[a, k] = x[tets[t, k + 1], a] - x[i0, a]
-        F = np.zeros((3, 3))
         for a in range(3):
             for b in range(3):
                 F[a, b] = Ds[a, 0] * dm_inv[t, 0, b] + Ds[a, 1] * dm_inv[t, 1, b] + Ds[a, 2] * dm_inv[t, 2, b]
@@ -558,7 +560,6 @@ def soft_field(x: np.ndarray, tets: np.ndarray, dm_inv: np.ndarray, vol: np.ndar
             for b in range(3):
                 ic += F[a, b] * F[a, b]
         fa, fb, fc, fd, fe, fg, fh, fi, fk = F[0, 0], F[0, 1], F[0, 2], F[1, 0], F[1, 1], F[1, 2], F[2, 0], F[2, 1], F[2, 2]
-        cof = np.empty((3, 3))
         cof[0, 0], cof[0, 1], cof[0, 2] = fe * fk - fg * fi, fg * fh - fd * fk, fd * fi - fe * fh
         cof[1, 0], cof[1, 1], cof[1, 2] = fc * fi - fb * fk, fa * fk - fc * fh, fb * fh - fa * fi
         cof[2, 0], cof[2, 1], cof[2, 2] = fb * fg - fc * fe, fc * fd - fa * fg, fa * fe - fb * fd
@@ -566,7 +567,6 @@ def soft_field(x: np.ndarray, tets: np.ndarray, dm_inv: np.ndarray, vol: np.ndar
         s1 = mu * (1.0 - 1.0 / (ic + 1.0))
         s2 = lam * (J - 1.0) - 0.75 * mu
         for a in range(3):
-            h = np.zeros(3)
             for k in range(3):  # H[a, k] = -V0 sum_b P[a, b] dm_inv[k, b]: the force on node k + 1
                 acc = 0.0
                 for b in range(3):
