@@ -2,7 +2,7 @@
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
 #   bash tools/policy_experiment.sh [collect|collect-recovery|collect-first|train|ablations|export|tables|all]   (default: all)
-#   bash tools/policy_experiment.sh longer|closed-loop   (the comparisons of docs/results/policy.md; not in all)
+#   bash tools/policy_experiment.sh longer|closed-loop|collect-more   (the comparisons of docs/results/policy.md; not in all)
 # Seeds: training scenes from 2000, validation scenes 1000-1015 (the training configs' eval_scenes),
 # reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
 set -euo pipefail
@@ -37,6 +37,19 @@ if [[ $step == collect-recovery || $step == all ]]; then
     --option attempts=3 "${C[@]}"
   twin collect --out $R/short --objects stuffed_apple sponge --orientations 90 --seed-list $(seq 2000 2014) "${C[@]}"
   twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2000 2007) \
+    --option attempts=3 "${C[@]}"
+fi
+if [[ $step == collect-more ]]; then
+  # A second recovery set on new scenes, for training/sim_all_vit_lstm.toml (the larger plan of
+  # docs/results/policy.md): both demonstrator versions on the box, the current one on the others.
+  R=data/more_recovery
+  C=(--demo-config training/demo_recovery.toml --workers "$W")
+  twin collect --out $R/long --objects corrugated_box --orientations 45 90 135 --seed-list $(seq 2040 2079) \
+    --option attempts=3 "${C[@]}"
+  twin collect --out $R/short --objects stuffed_apple sponge --orientations 90 --seed-list $(seq 2015 2029) "${C[@]}"
+  twin collect --out data/more_first_recovery/long --objects corrugated_box --orientations 45 90 135 \
+    --seed-list $(seq 2040 2079) --option attempts=3 --demo-config training/demo_first_recovery.toml --workers "$W"
+  twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2008 2015) \
     --option attempts=3 "${C[@]}"
 fi
 if [[ $step == collect-first || $step == all ]]; then

@@ -149,18 +149,24 @@ def test_shipped_configs_load_and_smoke_trains(tmp_path, trial_dirs):
     assert main(["train", "--config", str(bad)]) == 2
 
 
-def test_autocast_path_matches_fp32(hand):
-    """The mixed-precision code path (bf16 autocast, as on CUDA; exercised here on CPU) is finite and close."""
+def _two_trial_batch(hand):
+    """A normalised batch of two 16-tick synthetic trials, a seeded untrained ViT-LSTM and the paper's k."""
+    from twin.data.synthetic import synthetic_trial
     from twin.learn.data import collate, sequence_from_trial
     from twin.learn.model import build_model
-    from twin.data.synthetic import synthetic_trial
-    from twin.learn.train import batch_to_device, compute_loss
+    from twin.learn.train import batch_to_device
 
     seqs = [sequence_from_trial(synthetic_trial(16, spec=hand, seed=i), hand) for i in range(2)]
     t = batch_to_device(collate(seqs, fit_normalizer(seqs)), torch.device("cpu"))
     torch.manual_seed(0)
-    m = build_model()
-    k = {"joint": 0.1, "leader": 0.1, "tactile": 0.1}
+    return t, build_model(), {"joint": 0.1, "leader": 0.1, "tactile": 0.1}
+
+
+def test_autocast_path_matches_fp32(hand):
+    """The mixed-precision code path (bf16 autocast, as on CUDA; exercised here on CPU) is finite and close."""
+    from twin.learn.train import compute_loss
+
+    t, m, k = _two_trial_batch(hand)
     a = compute_loss(m, t, k).total
     b = compute_loss(m, t, k, amp_dtype=torch.bfloat16).total
     assert b.dtype == torch.float32 and abs(float(a.detach()) - float(b.detach())) < 1e-2 * float(a.detach())
@@ -194,3 +200,68 @@ def test_every_shipped_experiment_config_loads():
             kinds[f.stem] = load_train_config(f).model.kind
     assert {kinds[f"sim_recovery_{k}"] for k in ("vit_lstm", "lstm_only", "vit_only")} == {"vit_lstm", "lstm_only",
                                                                                           "vit_only"}
+
+
+def test_input_noise_perturbs_the_inputs_and_not_the_targets(hand):
+    """``input_noise``: the model sees noisy joints and taxels, the loss compares with the clean data."""
+    import pytest
+    from twin.learn.loss import sequence_loss
+    from twin.learn.train import compute_loss
+
+    t, m, k = _two_trial_batch(hand)
+    clean = float(compute_loss(m, t, k).total)
+    torch.manual_seed(5)
+    noisy = compute_loss(m, t, k, input_noise=(0.05, 0.05))
+    torch.manual_seed(5)  # the same draws by hand: noisy inputs, clean targets
+    xj = t["joint"] + 0.05 * torch.randn_like(t["joint"])
+    xt = t["tactile"] + 0.05 * torch.randn_like(t["tactile"])
+    out = m.forward_sequence(xt, xj)
+    ref = sequence_loss(out.joint, out.leader, out.tactile, t["joint"], t["leader"], t["tactile"], t["mask"], k)
+    assert float(noisy.total) == pytest.approx(float(ref.total), rel=1e-6)
+    assert float(noisy.total) != clean
+    assert float((out.leader - m.forward_sequence(t["tactile"], t["joint"]).leader).abs().max()) > 1e-4
+    for name in ("input_noise_joint", "input_noise_tactile"):
+        for bad in (-0.1, float("nan")):
+            with pytest.raises(ValueError, match=name):
+                OptimConfig(**{name: bad}).validate()
+
+
+def test_ema_update_follows_its_formula():
+    from twin.learn.model import build_model
+    from twin.learn.train import ema_update
+
+    torch.manual_seed(0)
+    a, b = build_model(), build_model()
+    before = {k: v.clone() for k, v in a.state_dict().items()}
+    ema_update(a, b, decay=0.99, step=0)  # d = min(0.99, 1/10) = 0.1 on the first step
+    for k, v in a.state_dict().items():
+        if v.is_floating_point():
+            assert torch.allclose(v, 0.1 * before[k] + 0.9 * b.state_dict()[k], atol=1e-6)
+    ema_update(a, b, decay=0.5, step=1000)  # the ramp is past: d = 0.5
+    w = next(iter(a.state_dict()))
+    assert torch.allclose(a.state_dict()[w], 0.5 * (0.1 * before[w] + 0.9 * b.state_dict()[w]) + 0.5 * b.state_dict()[w],
+                          atol=1e-6)
+
+
+def test_ema_weights_are_judged_kept_as_best_and_resumed(tmp_path, trial_dirs):
+    """With ema_decay, best.pt holds the averaged weights, last.pt both, and chunks equal one run."""
+    def cfg() -> TrainConfig:
+        c = TrainConfig()
+        c.data.sources = [SourceConfig(path=str(trial_dirs["sim"]), weight=1.0, name="sim")]
+        c.data.val_fraction = 0.25
+        c.optim = OptimConfig(steps=6, batch_size=2, lr=1e-3, log_every=2, val_every=0, ckpt_every=0,
+                              device="cpu", ema_decay=0.9)
+        return c
+
+    one = train(cfg(), out_dir=tmp_path / "one", progress=False, tensorboard=False)
+    last, best = torch.load(one.last, weights_only=True), torch.load(one.best, weights_only=True)
+    assert set(last["ema"]) == set(last["model"])
+    assert all(torch.equal(best["model"][k], last["ema"][k]) for k in last["ema"])
+    assert any(not torch.equal(last["model"][k], last["ema"][k]) for k in last["ema"])
+    train(cfg(), out_dir=tmp_path / "chunks", until=3, progress=False, tensorboard=False)
+    rest = torch.load(train(cfg(), out_dir=tmp_path / "chunks", resume=True, progress=False,
+                            tensorboard=False).last, weights_only=True)
+    for key in ("model", "ema"):
+        assert all(torch.equal(last[key][k], rest[key][k]) for k in last[key]), key
+    with __import__("pytest").raises(ValueError, match="ema_decay"):
+        OptimConfig(ema_decay=1.0).validate()

@@ -54,14 +54,17 @@ def load_model_config(run_dir: str | os.PathLike) -> ModelConfig:
 
 def save_checkpoint(path: str | os.PathLike, *, model: TactileModel, step: int, optimizer=None, scaler=None,
                     rng_state: dict | None = None, best_val: float = float("inf"),
-                    extra: dict[str, Any] | None = None) -> Path:
-    """Atomic write of a weights-only-loadable checkpoint."""
+                    extra: dict[str, Any] | None = None, ema: TactileModel | None = None) -> Path:
+    """Atomic write of a weights-only-loadable checkpoint (``ema``: averaged weights kept beside the model's,
+    key ``ema``; readers that do not know it ignore it)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"format": FORMAT, "version": VERSION, "step": int(step), "model": model.state_dict(),
             "optimizer": optimizer.state_dict() if optimizer is not None else {},
             "scaler": scaler.state_dict() if scaler is not None else {},
             "rng": rng_state or {}, "best_val": float(best_val), "extra": extra or {}}
+    if ema is not None:
+        blob["ema"] = ema.state_dict()
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         torch.save(blob, tmp)

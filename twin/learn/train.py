@@ -15,6 +15,10 @@ and gradient-norm clipping (``optim.grad_clip_norm``).
   contiguous share of ``batch_size / N``; gradients are averaged over the processes (``torch.distributed``,
   gloo on CPU, nccl on CUDA with one GPU per process = ``LOCAL_RANK``), which equals one process on the
   whole batch. Rank 0 alone validates, evaluates in the sim and writes the outputs.
+* ``optim.input_noise_joint`` / ``input_noise_tactile`` > 0: Gaussian noise on the model's inputs (not
+  on the targets) during training, in normalised units.
+* ``optim.ema_decay`` > 0: an exponential moving average of the weights is what is validated, checked in
+  the sim and written as ``best.pt`` (``last.pt`` holds the trained weights and the average, for resuming).
 * Fine-tuning (``init_from = "CKPT.pt"``, or ``twin train --init CKPT.pt``): the run starts from that
   checkpoint's weights, with its model config and its normaliser (so the weights keep their meaning),
   and a fresh optimiser and schedule; ``model.kind`` must match. E.g. a sim-trained policy tuned on real
@@ -31,6 +35,7 @@ sim_eval.csv (step, object, orientation_deg, seed, success, aligned, held, axis_
 """
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import os
@@ -79,6 +84,16 @@ class OptimConfig:
     fast_paths: bool = True  # fused LSTM + CLS-only last encoder layer (exact); false = reference loop
     closed_loop_ratio: float = 0.0  # training-time input mixing with the model's predictions (0 = teacher forcing)
     closed_loop_feedback_grad: bool = False  # back-propagate through the fed-back predictions
+    # Gaussian noise added to the model's joint / tactile INPUTS during training (the targets stay clean),
+    # std in normalised units (the data span [0.1, 0.9]); 0 = off. It shows the model inputs a little off
+    # the demonstrations, as its own predictions are when fed back at run time. Drawn from torch's seeded
+    # RNG (saved in last.pt); under torchrun every process draws its own.
+    input_noise_joint: float = 0.0
+    input_noise_tactile: float = 0.0
+    # exponential moving average of the weights (0 = off; e.g. 0.99): validation, the closed-loop checks
+    # and best.pt use the averaged weights; last.pt keeps both. The decay ramps up as
+    # min(ema_decay, (1 + step) / (10 + step)), so early steps are not averaged with the initialisation.
+    ema_decay: float = 0.0
     log_every: int = 50  # steps between train-metric rows
     val_every: int = 500  # steps between validations (0 = only at the end)
     ckpt_every: int = 500  # steps between last.pt writes (always at the end)
@@ -99,6 +114,12 @@ class OptimConfig:
             raise ValueError(f"field 'grad_clip_norm' must be >= 0 (0 = off), got {self.grad_clip_norm}")
         if not 0.0 <= self.closed_loop_ratio <= 1.0:
             raise ValueError(f"field 'closed_loop_ratio' must be in [0, 1], got {self.closed_loop_ratio}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"field 'ema_decay' must be in [0, 1), got {self.ema_decay}")
+        for name in ("input_noise_joint", "input_noise_tactile"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"field '{name}' must be a finite number >= 0, got {v}")
         if self.amp not in ("auto", "bf16", "fp16", "off"):
             raise ValueError(f"field 'amp' must be auto/bf16/fp16/off, got {self.amp!r}")
         if min(self.log_every, self.val_every, self.ckpt_every) < 0:
@@ -275,6 +296,19 @@ def fit_normalizer(seqs: list[TrialSequence], min_range: dict[str, float] | None
                            "tactile": [s.tactile for s in seqs]}, min_range)
 
 
+def ema_update(ema: TactileModel, model: TactileModel, decay: float, step: int) -> None:
+    """``ema <- d * ema + (1 - d) * model`` for every floating parameter and buffer, with
+    ``d = min(decay, (1 + step) / (10 + step))`` (``step``: optimiser steps taken before this one)."""
+    d = min(float(decay), (1.0 + step) / (10.0 + step))
+    with torch.no_grad():
+        src = model.state_dict()
+        for name, v in ema.state_dict().items():
+            if v.is_floating_point():
+                v.lerp_(src[name].to(v.dtype), 1.0 - d)
+            else:
+                v.copy_(src[name])
+
+
 def batch_to_device(b: Batch, device: torch.device) -> dict[str, torch.Tensor]:
     return {"joint": torch.from_numpy(b.joint).to(device), "leader": torch.from_numpy(b.leader).to(device),
             "tactile": torch.from_numpy(b.tactile).to(device), "mask": torch.from_numpy(b.mask).to(device)}
@@ -282,18 +316,25 @@ def batch_to_device(b: Batch, device: torch.device) -> dict[str, torch.Tensor]:
 
 def compute_loss(model: TactileModel, t: dict[str, torch.Tensor], k: dict[str, float], stepwise: bool = False,
                  amp_dtype: torch.dtype | None = None, closed_loop_ratio: float = 0.0,
-                 feedback_grad: bool = False) -> LossTerms:
+                 feedback_grad: bool = False, input_noise: tuple[float, float] = (0.0, 0.0)) -> LossTerms:
     """Loss of one batch ``t`` (``batch_to_device``). Teacher-forced by default (``forward_sequence``:
     fused or reference loop per ``model.use_fast_paths``); ``stepwise``: the per-tick reference;
-    ``closed_loop_ratio`` > 0: inputs mixed with the previous prediction (``forward_sequence_closed_loop``)."""
+    ``closed_loop_ratio`` > 0: inputs mixed with the previous prediction (``forward_sequence_closed_loop``).
+    ``input_noise`` (joint, tactile) std, normalised units: Gaussian noise on the inputs only (torch's
+    RNG); the loss compares with the clean data."""
     dev = t["joint"].device
+    x_joint, x_tactile = t["joint"], t["tactile"]
+    if input_noise[0] > 0.0:
+        x_joint = x_joint + input_noise[0] * torch.randn_like(x_joint)
+    if input_noise[1] > 0.0:
+        x_tactile = x_tactile + input_noise[1] * torch.randn_like(x_tactile)
     with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
         if closed_loop_ratio > 0.0:
-            out = model.forward_sequence_closed_loop(t["tactile"], t["joint"], closed_loop_ratio,
+            out = model.forward_sequence_closed_loop(x_tactile, x_joint, closed_loop_ratio,
                                                      feedback_grad=feedback_grad)
         else:
             fn = model.forward_sequence_stepwise if stepwise else model.forward_sequence
-            out = fn(t["tactile"], t["joint"])
+            out = fn(x_tactile, x_joint)
     return sequence_loss(out.joint, out.leader, out.tactile, t["joint"], t["leader"], t["tactile"], t["mask"], k)
 
 
@@ -510,6 +551,13 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
 
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
+    ema: TactileModel | None = None  # the averaged weights (identical on every rank, like the model)
+    if oc.ema_decay > 0.0:
+        ema = copy.deepcopy(model)
+        ema.requires_grad_(False)
+        if blob is not None and blob.get("ema"):
+            ema.load_state_dict(blob["ema"])
+    judged = ema if ema is not None else model  # the weights that are validated, checked and kept as best
     sampler = ds.sampler(rng)
     val_seqs = ds.val_sequences()
     counts = parameter_counts(model)
@@ -537,14 +585,18 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
                 "sim_eval": [dict(r) for r in sim_rows]}
 
     def save_best() -> None:
-        save_checkpoint(best_path, model=model, step=step, rng_state=rng_state(), best_val=best_val, extra=extra())
+        save_checkpoint(best_path, model=judged, step=step, rng_state=rng_state(), best_val=best_val, extra=extra())
+
+    def save_last() -> None:
+        save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
+                        best_val=best_val, extra=extra(), ema=ema)
 
     def validate_now() -> float:
         """Validation metrics (logged); returns the loss per step (inf without a validation split)."""
         nonlocal best_val, val_metrics
         if not val_seqs:
             return math.inf
-        val_metrics = evaluate(model, val_seqs, norm, dev, k, oc.val_batch_size, amp_dtype)
+        val_metrics = evaluate(judged, val_seqs, norm, dev, k, oc.val_batch_size, amp_dtype)
         log.write(step, "val", val_metrics)
         v = val_metrics["all"]["loss_per_step"]
         if not cfg.sim_eval and v < best_val:
@@ -557,7 +609,7 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         nonlocal best_val, best_success, sim_rows
         v = validate_now()
         cand = out / "eval_candidate.pt"
-        save_checkpoint(cand, model=model, step=step)
+        save_checkpoint(cand, model=judged, step=step)
         try:
             sim_rows = sim_evaluator(cand, cfg.eval_scenes, cfg.eval_ticks, cfg.eval_closed_loop_ratio)
         finally:
@@ -580,7 +632,8 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         for g in opt.param_groups:
             g["lr"] = lr
         terms = compute_loss(model, batch_to_device(batch, dev), k, amp_dtype=amp_dtype,
-                             closed_loop_ratio=oc.closed_loop_ratio, feedback_grad=oc.closed_loop_feedback_grad)
+                             closed_loop_ratio=oc.closed_loop_ratio, feedback_grad=oc.closed_loop_feedback_grad,
+                             input_noise=(oc.input_noise_joint, oc.input_noise_tactile))
         opt.zero_grad(set_to_none=True)
         scaler.scale(terms.total).backward()
         if world > 1:
@@ -590,6 +643,8 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm))
         scaler.step(opt)
         scaler.update()
+        if ema is not None:
+            ema_update(ema, model, oc.ema_decay, step)
         step += 1
         n_seq += len(seqs) * world
         loss = _allreduce_mean(float(terms.total.detach()), world, dev)
@@ -610,16 +665,14 @@ def _train(cfg: TrainConfig, out: Path, dev: torch.device, dist_info: DistInfo, 
         elif main and oc.val_every and step % oc.val_every == 0 and step < stop:
             validate_now()
         if main and oc.ckpt_every and step % oc.ckpt_every == 0 and step < stop:
-            save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
-                            best_val=best_val, extra=extra())
+            save_last()
     bar.close()
     if main:
         if cfg.sim_eval:
             sim_eval_now()
         else:
             validate_now()
-        save_checkpoint(last_path, model=model, step=step, optimizer=opt, scaler=scaler, rng_state=rng_state(),
-                        best_val=best_val, extra=extra())
+        save_last()
         if not best_path.exists():  # no validation split: best = last
             save_best()
         log.close()
