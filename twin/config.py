@@ -12,7 +12,8 @@ Usage::
 
 Nested dataclasses map to TOML tables; tuples/lists map to arrays. A field's type decides the
 conversion (int, float, str, bool, tuple, list, Optional, nested dataclass). Unknown keys are
-errors (a typo must not silently fall back to a default). A dataclass may define
+errors (a typo must not silently fall back to a default). ``extends = "other.toml"`` at the top
+starts from another config and changes only what the file sets. A dataclass may define
 ``validate(self) -> None`` raising ValueError; its message is reported with the file. It may also
 define a classmethod ``migrate(data: dict) -> dict`` that moves the keys of an older layout of its
 fields into the current one before they are read (ValueError: reported like ``validate``'s).
@@ -144,16 +145,43 @@ def config_from_dict(cls: type[T], data: dict, source: str = "<dict>") -> T:
     return _from_dict(cls, data, source)
 
 
-def load_config(cls: type[T], path: str | os.PathLike) -> T:
-    """Load ``cls`` from a TOML file; ConfigError names the file and the field."""
-    path = Path(path)
+EXTENDS = "extends"  # top-level key: the path (relative to this file) of a config this one changes
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """``base`` with ``over``'s keys on top: tables merge key by key, anything else (arrays of tables
+    included) replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """The TOML of ``path`` with its ``extends`` chain resolved."""
     try:
         data = tomllib.loads(path.read_text())
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
-    return _from_dict(cls, data, str(path))
+    base = data.pop(EXTENDS, None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: field '{EXTENDS}': expected a path, got {base!r}")
+    base_path = path.parent / base
+    if base_path.resolve() in seen + (path.resolve(),):
+        raise ConfigError(f"{path}: field '{EXTENDS}': {base} extends itself")
+    return _merged(_read_toml(base_path, seen + (path.resolve(),)), data)
+
+
+def load_config(cls: type[T], path: str | os.PathLike) -> T:
+    """Load ``cls`` from a TOML file; ConfigError names the file and the field. A top-level
+    ``extends = "other.toml"`` (relative to the file) starts from that config: tables merge key by
+    key, other values and arrays of tables replace."""
+    path = Path(path)
+    return _from_dict(cls, _read_toml(path), str(path))
 
 
 def config_to_dict(obj: Any) -> Any:
