@@ -202,6 +202,46 @@ def test_compiled_transducer_gives_the_reference_counts():
         np.testing.assert_allclose(fast.state.hyst, slow.state.hyst, atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_an_unloaded_sample_is_a_sample_of_zero_forces(compiled):
+    """``sample_unloaded`` (the field's path when nothing touches the skin) gives the readings and the
+    play state of ``sample`` with an all-zero field, after loaded samples too (hysteresis released)."""
+    fast, slow = load_transducer(seed=5), load_transducer(seed=5)
+    fast.compiled = slow.compiled = compiled
+    f = np.zeros((368, 3))
+    f[100:130, 2] = 2.0
+    f[100:130, 0] = 0.4
+    t = 0.0
+    for i in range(80):
+        t += 0.05 if i % 7 else 0.031
+        if i % 3 == 0:
+            a, b = fast.sample(f * (1 + i % 5), t), slow.sample(f * (1 + i % 5), t)
+        else:
+            a, b = fast.sample_unloaded(t), slow.sample(np.zeros((368, 3)), t)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        np.testing.assert_array_equal(fast.state.hyst, slow.state.hyst)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_readings_handed_out_are_never_overwritten(compiled):
+    """The readings of a sample (rows of the transducer's block drawn ahead) keep their values through
+    later samples: new blocks, a new steady step (the block predicted again) and irregular steps."""
+    t_ = load_transducer(seed=2)
+    t_.compiled = compiled
+    f = np.zeros((368, 3))
+    f[:16, 2] = 1.0
+    kept, copies, t = [], [], 0.0
+    for i in range(100):
+        t += 0.05 if i < 40 else (0.02 if i % 9 else 0.007)
+        c, n = t_.sample(f * (i % 2), t)
+        kept.append((c, n))
+        copies.append((c.copy(), n.copy()))
+    for (c, n), (c0, n0) in zip(kept, copies):
+        np.testing.assert_array_equal(c, c0)
+        np.testing.assert_array_equal(n, n0)
+
+
 def test_compiled_sample_is_deterministic_per_seed():
     a, b = load_transducer(seed=11), load_transducer(seed=11)
     f = np.zeros((368, 3))

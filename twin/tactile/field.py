@@ -303,6 +303,8 @@ class _Plan(NamedTuple):
 
     ``key = body * L + slot`` (body: position in the rigid-body list, L sensored links); K segments,
     ascending by key (body-major), laid out padded to the widest one (W taxels): row k, column w.
+    The fields from ``W`` to ``fidx3`` are the NumPy reference's (None in a plan built for the compiled
+    kernel only, see :meth:`ContactField._plan`).
     """
 
     keys: tuple[int, ...]  # (K,) segment keys
@@ -329,17 +331,21 @@ class _Plan(NamedTuple):
     sdf: tuple  # (k0, k1, geom, dims (k1 - k0, D), box half extents (k1 - k0, 3, 1) m or None) runs of
     #             segments with one analytic shape of one kind (dims per segment), or (k0, k1, -1, body
     #             position, None) for a general body
-    rows: tuple[int, ...]  # stick-state rows of the loaded bodies
     fidx: np.ndarray  # (K, W) flat index into the active state (B, 369)
     fidx3: np.ndarray  # (K, 3, W) flat index into the anchor state (B, 3, 369)
+    rows: tuple[int, ...]  # stick-state rows of the loaded bodies
     compiled: bool  # every loaded body is one analytic shape: the compiled kernel handles the sample
-    # the compiled kernel's views (kernels.rigid_field): per segment (K, 5) int64 its body's shape kind,
-    # its stick-state row, the pose rows (see _gather) of its body and of its link, its taxel count
+    # the compiled kernel's arguments (kernels.rigid_field): per segment (K, 7) int64 its body's shape
+    # kind, its stick-state row, the pose rows (see _gather) of its body and of its link, its taxel
+    # count, its link's column in the field's per-link arrays and its kernel's offset there
     seg: np.ndarray
     frames: np.ndarray  # (R, 8) the static frame each pose row is composed with (column 0: 1 if any)
-    kdims: np.ndarray  # (K, 3) the collision dimensions of each segment's body
-    kern_t: np.ndarray  # (K, W, W) kern transposed ([k, from, to])
+    kdims: np.ndarray  # (K, 4) the collision dimensions of each segment's body, and its friction
     row_arr: np.ndarray  # (B',) int64 the rows of the loaded bodies
+
+
+_REFERENCE_FIELDS = ("W", "local4", "valid", "gidx", "distinct", "gz", "gxy", "kern", "mu", "inv_m", "cell", "sdf",
+                     "fidx", "fidx3")
 
 
 class _RigidSample(NamedTuple):
@@ -448,6 +454,12 @@ class ContactField:
             blk[3, 0] = 1.0
             self._slot_data.append((idx, blk, self.spread[int(self.links[s])] * self.params.skin_stiffness_N_per_m,
                                     self.taxel_friction[idx]))
+        # the same, link after link, for the compiled kernel (kernels.rigid_field): slot s's columns from
+        # _slot_start[s], its transposed kernel from _spread_start[s]
+        self._k_slots = (np.ascontiguousarray(np.concatenate([d[1] for d in self._slot_data], axis=2)),
+                         np.ascontiguousarray(np.concatenate([d[2].T.reshape(-1) for d in self._slot_data])),
+                         np.ascontiguousarray(np.concatenate([d[3] for d in self._slot_data]), dtype=float),
+                         np.ascontiguousarray(self.cell_m[self._slot_taxels]), self._slot_taxels)
         self._plans: dict[tuple, dict[tuple[int, ...], _Plan]] = {}  # rigid bodies -> segment keys -> plan
         prm = self.params  # the compiled kernel's parameters (kernels.rigid_field)
         self._kprm = np.array([prm.contact_range_m, prm.min_normal_N, prm.shear_stiffness_N_per_m,
@@ -608,6 +620,10 @@ class ContactField:
         transducer run in one compiled call (:func:`kernels.rigid_sample`); the results are the same.
         """
         rigid, soft, got = self._rigid_load(bodies)
+        if got is None and not soft:  # nothing touches the skin
+            self._release(rigid)
+            counts, newtons = transducer.sample_unloaded(t_s)
+            return np.zeros((self.n, 3)), counts, newtons
         if got is not None and not soft and self.compiled and got[0].compiled:
             targs = transducer.kernel_args(t_s)
             if targs is not None:
@@ -641,8 +657,8 @@ class ContactField:
             out = kernels.rigid_field(*self._kernel_args(rigid, plan, got[1]))
             self._r_engaged.update(plan.rows)
         else:
-            out = self._rigid_pack(rigid, self._rigid_arrays(rigid, got[0], *self._segment_rows(got[0], got[1]),
-                                                             got[2]))
+            plan = self._full_plan(got[0], rigid)
+            out = self._rigid_pack(rigid, self._rigid_arrays(rigid, plan, *self._segment_rows(plan, got[1]), got[2]))
         if soft:
             P, Fr = self.taxel_world()
             for b in soft:
@@ -667,8 +683,10 @@ class ContactField:
         """The loaded segments of this sample and their normal loads (the NumPy reference path); None
         if no sensored link carries load. Arguments as :meth:`_gather`."""
         got = self._gather(cps, rigid, plans, where)
-        return None if got is None else self._rigid_arrays(rigid, got[0], *self._segment_rows(got[0], got[1]),
-                                                           got[2])
+        if got is None:
+            return None
+        plan = self._full_plan(got[0], rigid)
+        return self._rigid_arrays(rigid, plan, *self._segment_rows(plan, got[1]), got[2])
 
     def _gather(self, cps, rigid: list[BodyRef], plans: dict | None = None, where: dict[int, int] | None = None
                 ) -> tuple[_Plan, list, dict[int, list]] | None:
@@ -783,8 +801,8 @@ class ContactField:
         springs of the rigid bodies without load)."""
         if len(rigid) > len(plan.bodies):
             self._release([b for j, b in enumerate(rigid) if j not in plan.geoms])
-        return (np.array(rows), plan.frames, plan.seg, plan.gidx, plan.kdims, plan.local4, plan.kern_t, plan.mu,
-                plan.cell, self._cell_off, plan.row_arr, self._kprm, self._r_act, self._r_anc)
+        return (np.array(rows), plan.frames, plan.seg, plan.kdims, *self._k_slots,
+                self._cell_off, plan.row_arr, self._kprm, self._r_act, self._r_anc)
 
     def _plans_for(self, rigid: list[BodyRef]) -> dict[tuple[int, ...], _Plan]:
         """The cache of :class:`_Plan` per segment keys for this list of rigid bodies."""
@@ -796,13 +814,61 @@ class ContactField:
             plans = self._plans[tuple(rigid)] = {}
         return plans
 
-    def _plan(self, keys: tuple[int, ...], rigid: list[BodyRef]) -> _Plan:
-        """Build (and cache) the :class:`_Plan` of the loaded segment keys (K,) with these rigid bodies."""
+    def _plan(self, keys: tuple[int, ...], rigid: list[BodyRef], full: bool | None = None) -> _Plan:
+        """Build (and cache) the :class:`_Plan` of the loaded segment keys (K,) with these rigid bodies.
+
+        ``full``: also the NumPy reference's arrays (``local4`` ... ``fidx3``); None: where the
+        reference path will use them (the compiled kernel reads the field's per-link arrays instead,
+        so its plans are a few small arrays)."""
         L, n1 = len(self.links), self.n + _ROW_PAD
         seg_slot = [k % L for k in keys]
         seg_body = [k // L for k in keys]
         seg_links = tuple(int(self.links[s]) for s in seg_slot)
-        K, W = len(keys), max(len(self._slot_idx[s]) for s in seg_slot)
+        bodies = tuple(sorted(set(seg_body)))
+        geoms = {j: self._geom(rigid[j].body_id) for j in bodies}
+        compiled = all(geoms[j].analytic and len(geoms[j].shapes) == 1 for j in bodies)
+        if full is None:
+            full = not (compiled and self.compiled)
+        rowmap = {j: self._rigid_row(rigid[j].body_id) for j in bodies}
+        # the pose rows of _gather: K contact sums, the bodies, the hand links, the palm
+        child_links = sorted({l for l in seg_links if l >= 0})
+        has_palm = -1 in seg_links
+        K, nb = len(keys), len(bodies)
+        kdims = np.zeros((K, 4))
+        if compiled:
+            for k, j in enumerate(seg_body):
+                d = np.asarray(geoms[j].shapes[0].dims, float).ravel()[:3]
+                kdims[k, :len(d)] = d
+                kdims[k, 3] = rigid[j].friction
+        frames = np.zeros((K + nb + len(child_links) + has_palm, 8))
+        for r, j in enumerate(bodies):
+            if geoms[j].frame is not None:
+                frames[K + r] = (1.0, *geoms[j].frame[0], *geoms[j].frame[1])
+        link_row = {l: K + nb + r for r, l in enumerate(child_links + [-1])}
+        seg = np.array([(geoms[j].shapes[0].geom if compiled else -1, rowmap[j], K + bodies.index(j), link_row[l],
+                         len(self._slot_idx[s]), self._slot_start[s], self._spread_start[s])
+                        for s, j, l in zip(seg_slot, seg_body, seg_links)], np.int64)
+        light = dict(keys=keys, seg_links=seg_links, seg_body=tuple(seg_body), child_links=child_links,
+                     has_palm=has_palm, bodies=bodies, geoms=geoms, rows=tuple(rowmap[j] for j in bodies),
+                     compiled=compiled, seg=seg, frames=frames, kdims=kdims,
+                     row_arr=np.array([rowmap[j] for j in bodies], np.int64))
+        plan = _Plan(**light, **(self._plan_arrays(seg_slot, seg_body, rigid, geoms, rowmap) if full else
+                                 dict.fromkeys(_REFERENCE_FIELDS)))
+        plans = self._plans_for(rigid)
+        if len(plans) >= _PLAN_CACHE_MAX:
+            plans.clear()
+        plans[keys] = plan
+        return plan
+
+    def _full_plan(self, plan: _Plan, rigid: list[BodyRef]) -> _Plan:
+        """``plan`` with the NumPy reference's arrays (built and cached in its place if it lacks them)."""
+        return plan if plan.local4 is not None else self._plan(plan.keys, rigid, full=True)
+
+    def _plan_arrays(self, seg_slot: list[int], seg_body: list[int], rigid: list[BodyRef], geoms: dict,
+                     rowmap: dict) -> dict:
+        """The NumPy reference's fields of :class:`_Plan` (``local4`` ... ``fidx3``)."""
+        n1 = self.n + _ROW_PAD
+        K, W = len(seg_slot), max(len(self._slot_idx[s]) for s in seg_slot)
         local = np.zeros((K, 4, 4, W))  # [k, coordinate (+ homogeneous), column, taxel]
         local[:, 3, 0, :] = 1.0
         gidx = np.full((K, W), self.n, np.int64)
@@ -819,8 +885,6 @@ class ContactField:
             cell[k, :n] = self.cell_m[idx]
         valid = gidx < self.n
         bodies = tuple(sorted(set(seg_body)))
-        geoms = {j: self._geom(rigid[j].body_id) for j in bodies}
-        rowmap = {j: self._rigid_row(rigid[j].body_id) for j in bodies}
         seg_row = np.array([rowmap[j] for j in seg_body], np.int64)
         # signed-distance runs: consecutive bodies with one analytic shape of the same kind share a call
         runs: list[list] = []
@@ -837,41 +901,14 @@ class ContactField:
             else:
                 runs.append([bstart, bend, -1, j])
             bstart = bend
-        compiled = all(geoms[j].analytic and len(geoms[j].shapes) == 1 for j in bodies)
-        kdims = np.zeros((K, 3))
-        if compiled:
-            for k, j in enumerate(seg_body):
-                d = np.asarray(geoms[j].shapes[0].dims, float).ravel()[:3]
-                kdims[k, :len(d)] = d
-        # the pose rows of _gather: K contact sums, the bodies, the hand links, the palm
-        child_links = sorted({l for l in seg_links if l >= 0})
-        has_palm = -1 in seg_links
-        nb = len(bodies)
-        frames = np.zeros((K + nb + len(child_links) + has_palm, 8))
-        for r, j in enumerate(bodies):
-            if geoms[j].frame is not None:
-                frames[K + r] = (1.0, *geoms[j].frame[0], *geoms[j].frame[1])
-        link_row = {l: K + nb + r for r, l in enumerate(child_links + [-1])}
-        seg = np.array([(geoms[j].shapes[0].geom if compiled else -1, rowmap[j], K + bodies.index(j), link_row[l],
-                         len(self._slot_idx[s])) for s, j, l in zip(seg_slot, seg_body, seg_links)], np.int64)
-        plan = _Plan(keys=keys, seg_links=seg_links, seg_body=tuple(seg_body),
-                     child_links=child_links, has_palm=has_palm,
-                     bodies=bodies, geoms=geoms, W=W, local4=np.ascontiguousarray(local.reshape(K, 4, 4 * W)),
-                     valid=valid, gidx=gidx, distinct=len(set(seg_slot)) == len(seg_slot),
-                     gz=3 * gidx + 2, gxy=3 * gidx[:, None, :] + np.arange(2)[None, :, None], kern=kern, mu=mu,
-                     inv_m=1.0 / np.arange(1, W * len(self._cell_off) + 1), cell=cell, sdf=tuple(
-                         (k0, k1, gk, dims, 0.5 * dims[:, :3, None] if gk == GEOM_BOX else None)
-                         for k0, k1, gk, dims in runs),
-                     rows=tuple(rowmap[j] for j in bodies), fidx=seg_row[:, None] * n1 + gidx,
-                     fidx3=(3 * seg_row[:, None, None] + np.arange(3)[None, :, None]) * n1 + gidx[:, None, :],
-                     compiled=compiled, seg=seg, frames=frames, kdims=kdims,
-                     kern_t=np.ascontiguousarray(kern.transpose(0, 2, 1)),
-                     row_arr=np.array([rowmap[j] for j in bodies], np.int64))
-        plans = self._plans_for(rigid)
-        if len(plans) >= _PLAN_CACHE_MAX:
-            plans.clear()
-        plans[keys] = plan
-        return plan
+        return dict(W=W, local4=np.ascontiguousarray(local.reshape(K, 4, 4 * W)), valid=valid, gidx=gidx,
+                    distinct=len(set(seg_slot)) == len(seg_slot), gz=3 * gidx + 2,
+                    gxy=3 * gidx[:, None, :] + np.arange(2)[None, :, None], kern=kern, mu=mu,
+                    inv_m=1.0 / np.arange(1, W * len(self._cell_off) + 1), cell=cell, sdf=tuple(
+                        (k0, k1, gk, dims, 0.5 * dims[:, :3, None] if gk == GEOM_BOX else None)
+                        for k0, k1, gk, dims in runs),
+                    fidx=seg_row[:, None] * n1 + gidx,
+                    fidx3=(3 * seg_row[:, None, None] + np.arange(3)[None, :, None]) * n1 + gidx[:, None, :])
 
     def _loads(self, rigid: list[BodyRef], plan: _Plan, a: np.ndarray, vb: np.ndarray, X: np.ndarray,
                points: dict[int, list], inv: dict) -> np.ndarray:

@@ -11,7 +11,9 @@ against:
   stick-slip update of the springs (state arrays updated in place) and the ``(368, 3)`` field.
 * :func:`transduce_sample` - the per-module linear maps (spread, Poisson shear, coupling,
   sensitivity) on the modules that carry load, the hysteresis play operator, the rest reading,
-  rounding and the reading in newtons.
+  rounding and the reading in newtons, written over the unloaded reading that the transducer
+  computes ahead for a block of samples (an unloaded module costs nothing per sample: the memory a
+  sample touches, not its arithmetic, is what costs right after the physics step).
 * :func:`rigid_sample` - both in one call (a compiled call costs microseconds right after a physics
   step, mostly in passing its arguments).
 * :func:`soft_field` - one soft (FEM) body's field: the elastic node forces of its deformed mesh, their
@@ -175,12 +177,14 @@ def _sift(h: np.ndarray, i: int, n: int) -> None:
 
 
 @_jit
-def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndarray, dims: np.ndarray,
-           local4: np.ndarray, kern_t: np.ndarray, mu: np.ndarray, cell: np.ndarray, cell_off: np.ndarray,
+def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, dims: np.ndarray, loc: np.ndarray,
+           kern_t: np.ndarray, fr: np.ndarray, cell: np.ndarray, gidx: np.ndarray, cell_off: np.ndarray,
            body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray) -> np.ndarray:
     """The rigid contact field of one sample, (368, 3) N (see :func:`rigid_field`)."""
     K = seg.shape[0]
-    W = kern_t.shape[1]
+    W = 1
+    for k in range(K):
+        W = max(W, seg[k, 4])
     Q = cell_off.shape[0]
     n_taxels = act.shape[1] - 1
     contact_range_m, min_normal_N, ks = prm[0], prm[1], prm[2]
@@ -208,12 +212,13 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
     prev = np.empty((K, W), np.bool_)  # spring engaged before this sample
     for k in range(K):
         for w in range(seg[k, 4]):
-            prev[k, w] = act[seg[k, 1], gidx[k, w]]
+            prev[k, w] = act[seg[k, 1], gidx[seg[k, 5] + w]]
     for r in body_rows:  # engaged exactly where in contact now
         act[r, :] = False
     for k in range(K):
         nw, row, geom = seg[k, 4], seg[k, 1], seg[k, 0]
         jb, jl = seg[k, 2], seg[k, 3]
+        off, koff, fric = seg[k, 5], seg[k, 6], dims[k, 3]
         # the segment's summed contact: total force F, normal force Fn, contact normal n_c (hand -> object)
         fx, fy, fz, fn = poses[k, 0], poses[k, 1], poses[k, 2], poses[k, 3]
         nx, ny, nz = poses[k, 4], poses[k, 5], poses[k, 6]
@@ -238,17 +243,16 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
         # the taxels in the field frame: positions, shear axes (rows 0-2 of M on the local columns), the
         # facing cosine (row 3 on the normals), the engine friction along the shear axes (row 4)
         for w in range(nw):
+            col = off + w
             for h in range(3):
-                col = h * W + w
                 for i in range(3):
-                    X[3 * h + i, w] = M[i, 0] * local4[k, 0, col] + M[i, 1] * local4[k, 1, col] \
-                        + M[i, 2] * local4[k, 2, col] + M[i, 3] * local4[k, 3, col]
+                    X[3 * h + i, w] = M[i, 0] * loc[0, h, col] + M[i, 1] * loc[1, h, col] \
+                        + M[i, 2] * loc[2, h, col] + M[i, 3] * loc[3, h, col]
                 if h > 0:
-                    E[h - 1, w] = M[4, 0] * local4[k, 0, col] + M[4, 1] * local4[k, 1, col] \
-                        + M[4, 2] * local4[k, 2, col] + M[4, 3] * local4[k, 3, col]
-            col = 3 * W + w
-            X[9, w] = M[3, 0] * local4[k, 0, col] + M[3, 1] * local4[k, 1, col] + M[3, 2] * local4[k, 2, col] \
-                + M[3, 3] * local4[k, 3, col]
+                    E[h - 1, w] = M[4, 0] * loc[0, h, col] + M[4, 1] * loc[1, h, col] \
+                        + M[4, 2] * loc[2, h, col] + M[4, 3] * loc[3, h, col]
+            X[9, w] = M[3, 0] * loc[0, 3, col] + M[3, 1] * loc[1, 3, col] + M[3, 2] * loc[2, 3, col] \
+                + M[3, 3] * loc[3, 3, col]
         # gaps of the facing taxels' cell points, limited to contact_range_m beyond the closest one
         dk0, dk1, dk2 = dims[k, 0], dims[k, 1], dims[k, 2]
         if Q > 1:  # skip the taxels none of whose cell points can come within that limit: a cell point
@@ -258,19 +262,20 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
                 gc = inf
                 if X[9, w] > FACING_COS:
                     gc = _sdf(geom, dk0, dk1, dk2, X[0, w], X[1, w], X[2, w])
-                    cut = min(cut, gc + cell[k, w] * r_off)
+                    cut = min(cut, gc + cell[off + w] * r_off)
                 depth[w] = gc  # (scratch: the centre's gap)
             cut += contact_range_m + 1e-9 * (1.0 + abs(cut))
         gmin = inf
         for w in range(nw):
-            facing = X[9, w] > FACING_COS and (Q == 1 or depth[w] - cell[k, w] * r_off <= cut)
+            cw = cell[off + w]
+            facing = X[9, w] > FACING_COS and (Q == 1 or depth[w] - cw * r_off <= cut)
             for q in range(Q):
                 if not facing:
                     g = inf
                 elif Q == 1:
                     g = _sdf(geom, dk0, dk1, dk2, X[0, w], X[1, w], X[2, w])
                 else:  # the cell point P + c (ox sx + oy sy)
-                    cx, cy = cell[k, w] * cell_off[q, 0], cell[k, w] * cell_off[q, 1]
+                    cx, cy = cw * cell_off[q, 0], cw * cell_off[q, 1]
                     g = _sdf(geom, dk0, dk1, dk2, X[0, w] + X[3, w] * inv_ks * cx + X[6, w] * inv_ks * cy,
                              X[1, w] + X[4, w] * inv_ks * cx + X[7, w] * inv_ks * cy,
                              X[2, w] + X[5, w] * inv_ks * cx + X[8, w] * inv_ks * cy)
@@ -305,13 +310,14 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
         for t in range(nl):
             v = loaded[t]
             dv = depth[v]
+            base = koff + v * nw
             for w in range(nw):
-                fnk[w] += kern_t[k, v, w] * dv
+                fnk[w] += kern_t[base + w] * dv
         # stick-slip shear along (sx, sy)
         sx = sy = sz = 0.0  # (redistribute) the segment's shear minus the engine's force, field frame x ks
         tot = 0.0
         for w in range(nw):
-            t = gidx[k, w]
+            t = gidx[off + w]
             f = fnk[w]
             touch = f > min_normal_N
             fn_t = f if touch else 0.0
@@ -330,7 +336,7 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
                 u0 += e0
                 u1 += e1
             mag = np.sqrt(u0 * u0 + u1 * u1)
-            cone = mu[k, w] * fn_t
+            cone = fr[off + w] * fric * fn_t
             if mag > cone:  # slip: limit to the cone, re-anchor so the spring carries the rest
                 sc = cone / max(mag, cone + 1e-300)
                 u0 *= sc
@@ -351,7 +357,7 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
                 sz += X[5, w] * v0 + X[8, w] * v1
                 tot += fn_t
         for w in range(nw):
-            t = gidx[k, w]
+            t = gidx[off + w]
             u0, u1 = U[0, w], U[1, w]
             if redistribute:  # net = the engine's force; each taxel held in its cone
                 f = fnk[w]
@@ -371,8 +377,8 @@ def _rigid(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndar
 
 
 @_jit
-def rigid_field(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndarray, dims: np.ndarray,
-                local4: np.ndarray, kern_t: np.ndarray, mu: np.ndarray, cell: np.ndarray, cell_off: np.ndarray,
+def rigid_field(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, dims: np.ndarray, loc: np.ndarray,
+                kern_t: np.ndarray, fr: np.ndarray, cell: np.ndarray, gidx: np.ndarray, cell_off: np.ndarray,
                 body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray) -> np.ndarray:
     """One sample of the rigid contact field, (368, 3) N (x, y shear, z normal), from the engine's
     summed contacts and the raw link and body poses (see :meth:`twin.tactile.field.ContactField._loads`
@@ -381,31 +387,34 @@ def rigid_field(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np
     ``poses`` (R, 7): rows 0..K-1 the K segments' summed contact (total force on the hand F (3) N,
     normal force Fn N, summed contact normal on the object (3)), then pose rows (position m,
     quaternion xyzw) composed with the static ``frames`` (R, 8) (see :func:`_frames`): the loaded
-    bodies' field frames and the loaded links' frames. ``seg`` (K, 5) int per segment: shape kind,
-    stick-state row, pose row of its body, pose row of its link, taxel count n_k; ``gidx`` (K, W) server
-    taxel index; ``dims`` (K, 3) the body's analytic shape in its field frame; from the plan:
-    ``local4`` (K, 4, 4 W) the homogeneous taxel data in the link frame, ``kern_t`` (K, W, W) N/m the
-    transposed skin-spread kernel x skin stiffness ([k, from, to]), ``mu`` (K, W), ``cell`` (K, W) m
-    the cell widths, ``cell_off`` (Q, 2) the cell points (in cell widths along sx, sy);
-    ``body_rows`` the stick-state rows of the loaded bodies; ``prm`` (6,): contact range m, min normal
-    N, shear stiffness N/m, skin stiffness N/m, engine shear (0/1), redistribute (0/1)
+    bodies' field frames and the loaded links' frames. ``seg`` (K, 7) int per segment: shape kind,
+    stick-state row, pose row of its body, pose row of its link, taxel count n_k, its link's first
+    column in the per-taxel arrays, its link's offset in ``kern_t``; ``dims`` (K, 4) the body's
+    analytic shape in its field frame and its friction coefficient. The sensored links' static data,
+    link after link (the field's slot order; n_k columns each): ``loc`` (4, 4, 368) the homogeneous
+    taxel data in the link frame ([coordinate, column: position, ks sx, ks sy, normal, taxel]),
+    ``kern_t`` the transposed skin-spread kernels x skin stiffness (n_k x n_k per link, [from, to]
+    row-major) N/m, ``fr`` the skin friction factor, ``cell`` m the cell widths, ``gidx`` the server
+    taxel index; ``cell_off`` (Q, 2) the cell points (in cell widths along sx, sy); ``body_rows`` the
+    stick-state rows of the loaded bodies; ``prm`` (6,): contact range m, min normal N, shear
+    stiffness N/m, skin stiffness N/m, engine shear (0/1), redistribute (0/1)
     (``FieldParams.springs_redistribute``, see ``ContactField._redistribute``); ``act`` (B, 369) bool
     and ``anc`` (B, 3, 369) m the stick-slip state (updated in place).
     """
-    return _rigid(poses, frames, seg, gidx, dims, local4, kern_t, mu, cell, cell_off, body_rows, prm, act, anc)
+    return _rigid(poses, frames, seg, dims, loc, kern_t, fr, cell, gidx, cell_off, body_rows, prm, act, anc)
 
 
 @_jit
 def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray,
-               band_half: float, rest: np.ndarray, baseline: np.ndarray, nominal: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """One loaded transducer sample on flat (1104,) arrays (see :func:`transduce_sample`); returns the
-    counts and newtons (1104,); ``hyst`` is updated in place."""
-    n = f.shape[0]
+               band_half: float, rest: np.ndarray, baseline: np.ndarray, nominal: np.ndarray, hot: np.ndarray,
+               counts: np.ndarray, newtons: np.ndarray) -> None:
+    """One transducer sample on flat (1104,) arrays (see :func:`transduce_sample`): ``counts`` and
+    ``newtons`` hold the unloaded reading on entry and the reading on return; only the blocks that
+    carry load are computed. ``hyst`` and ``hot`` (nb,) bool (the block's play-operator state may be
+    non-zero) are updated in place: an unloaded block's state is the band [0, 0], i.e. zero."""
     dmax = 0
     for b in range(blocks.shape[0]):
         dmax = max(dmax, blocks[b, 1])
-    lin = np.zeros(n)
     acc = np.empty(dmax)
     nz_j = np.empty(dmax, np.int64)
     nz_x = np.empty(dmax)
@@ -418,6 +427,13 @@ def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.
                 nz_j[nz] = j
                 nz_x[nz] = x
                 nz += 1
+        if nz == 0:  # reads its rest reading (already in counts / newtons)
+            if hot[b]:
+                for i in range(d):
+                    hyst[perm3[s + i]] = 0.0
+                hot[b] = False
+            continue
+        hot[b] = True
         for i in range(d):
             acc[i] = 0.0
         for q in range(nz):  # the block's map, column by column over the loaded inputs (ascending)
@@ -426,26 +442,22 @@ def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.
             for i in range(d):
                 acc[i] += maps_t[col + i] * x
         for i in range(d):
-            lin[perm3[s + i]] = acc[i]
-    counts = np.empty(n, np.uint16)
-    newtons = np.empty(n)
-    for t in range(n):
-        v = lin[t]
-        band = abs(v) * band_half
-        h = max(hyst[t], v - band)
-        h = min(h, v + band)
-        hyst[t] = h
-        c = np.rint(h + rest[t])
-        c = min(max(c, 0.0), 65535.0)
-        counts[t] = np.uint16(c)
-        newtons[t] = (c - baseline[t]) / nominal[t]
-    return counts, newtons
+            t = perm3[s + i]
+            v = acc[i]
+            band = abs(v) * band_half
+            h = max(hyst[t], v - band)
+            h = min(h, v + band)
+            hyst[t] = h
+            c = np.rint(h + rest[t])
+            c = min(max(c, 0.0), 65535.0)
+            counts[t] = np.uint16(c)
+            newtons[t] = (c - baseline[t]) / nominal[t]
 
 
 @_jit
 def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray,
-                     band_half: float, rest: np.ndarray, i: int, baseline: np.ndarray, nominal: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     band_half: float, rest: np.ndarray, i: int, baseline: np.ndarray, nominal: np.ndarray,
+                     hot: np.ndarray, counts: np.ndarray, newtons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One transducer sample (see :meth:`twin.tactile.transducer.Transducer.sample`): counts (368, 3)
     uint16 and newtons (368, 3) N.
 
@@ -454,25 +466,28 @@ def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_
     ``maps_t`` flat LSB/N (each module block's (3 m, 3 m) map column-major); ``hyst`` (368, 3) the play
     operator's state in counts above rest (updated in place), ``band_half`` = hysteresis_frac / 2;
     ``rest`` (B, 368, 3) counts (noise + baseline + drift) of the samples drawn ahead, ``i`` this
-    sample's row; ``baseline``, ``nominal`` (1104,) counts and LSB/N.
+    sample's row; ``baseline``, ``nominal`` (1104,) counts and LSB/N; ``hot`` (nb,) bool per block: its
+    play-operator state may be non-zero (updated in place); ``counts`` (368, 3) uint16 and ``newtons``
+    (368, 3) N: this sample's unloaded reading, overwritten where a block carries load and returned.
     """
-    c, nw = _transduce(f.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1),
-                       baseline, nominal)
-    return c.reshape(f.shape), nw.reshape(f.shape)
+    _transduce(f.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1), baseline,
+               nominal, hot, counts.reshape(-1), newtons.reshape(-1))
+    return counts, newtons
 
 
 @_jit
-def rigid_sample(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, gidx: np.ndarray, dims: np.ndarray,
-                 local4: np.ndarray, kern_t: np.ndarray, mu: np.ndarray, cell: np.ndarray, cell_off: np.ndarray,
+def rigid_sample(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, dims: np.ndarray, loc: np.ndarray,
+                 kern_t: np.ndarray, fr: np.ndarray, cell: np.ndarray, gidx: np.ndarray, cell_off: np.ndarray,
                  body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray, perm3: np.ndarray,
                  blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray, band_half: float, rest: np.ndarray,
-                 i: int, baseline: np.ndarray, nominal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 i: int, baseline: np.ndarray, nominal: np.ndarray, hot: np.ndarray, counts: np.ndarray,
+                 newtons: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`rigid_field` then :func:`transduce_sample` of its field, in one call (arguments as
     theirs): the field (368, 3) N, counts (368, 3) uint16 and newtons (368, 3) N."""
-    out = _rigid(poses, frames, seg, gidx, dims, local4, kern_t, mu, cell, cell_off, body_rows, prm, act, anc)
-    c, nw = _transduce(out.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1),
-                       baseline, nominal)
-    return out, c.reshape(out.shape), nw.reshape(out.shape)
+    out = _rigid(poses, frames, seg, dims, loc, kern_t, fr, cell, gidx, cell_off, body_rows, prm, act, anc)
+    _transduce(out.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1), baseline,
+               nominal, hot, counts.reshape(-1), newtons.reshape(-1))
+    return out, counts, newtons
 
 
 @_jit
@@ -685,15 +700,18 @@ def warm_up() -> float:
     poses[1:, 6] = 1.0
     frames = np.zeros((3, 8))
     frames[1, 0], frames[1, 7] = 1.0, 1.0
-    seg = np.array([[GEOM_BOX, 0, 1, 2, W]], np.int64)
-    field = (poses, frames, seg, np.zeros((1, W), np.int64), np.ones((1, 3)), np.zeros((1, 4, 4 * W)),
-             np.zeros((1, W, W)), np.zeros((1, W)), np.zeros((1, W)), np.zeros((9, 2)), np.zeros(1, np.int64),
+    seg = np.array([[GEOM_BOX, 0, 1, 2, W, 0, 0]], np.int64)
+    field = (poses, frames, seg, np.ones((1, 4)), np.zeros((4, 4, W)), np.zeros(W * W), np.zeros(W), np.zeros(W),
+             np.zeros(W, np.int64), np.zeros((9, 2)), np.zeros(1, np.int64),
              np.array([4e-3, 1e-4, 2000.0, 2000.0, 1.0, 1.0]), np.zeros((1, 369), np.bool_), np.zeros((1, 3, 369)))
     rigid_field(*field)
     maps = (np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9))
-    rigid_sample(*field, *maps, np.zeros((368, 3)), 0.01, np.zeros((1, 368, 3)), 0, np.zeros(1104), np.ones(1104))
+    hot = np.zeros(1, np.bool_)
+    rigid_sample(*field, *maps, np.zeros((368, 3)), 0.01, np.zeros((1, 368, 3)), 0, np.zeros(1104), np.ones(1104), hot,
+                 np.zeros((368, 3), np.uint16), np.zeros((368, 3)))
     z = np.zeros(3)
-    transduce_sample(np.zeros((1, 3)), *maps, np.zeros((1, 3)), 0.01, np.zeros((1, 1, 3)), 0, z, np.ones(3))
+    transduce_sample(np.zeros((1, 3)), *maps, np.zeros((1, 3)), 0.01, np.zeros((1, 1, 3)), 0, z, np.ones(3), hot,
+                     np.zeros((1, 3), np.uint16), np.zeros((1, 3)))
     q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     taxel_poses(q, np.zeros(1, np.int64), np.zeros((1, 3, 4)), np.zeros((1, 3)), np.zeros((1, 3, 3)))
     b2 = np.zeros((1, 3))

@@ -245,11 +245,14 @@ class _State:
     hyst: np.ndarray  # (368, 3) counts (N-equivalent x sensitivity), play-operator state
     drift: np.ndarray  # (368, 3) LSB, drift after the last sample
     t_last: float | None = None  # s, time of the last sample
+    hot: np.ndarray | None = None  # (nb,) bool per kernel block: its ``hyst`` may be non-zero (None: unknown)
 
 
 class _Ahead:
     """The random part of the next ``B`` samples (see the module docstring), in buffers that are
-    reused block after block (fresh large arrays per block would cost page faults).
+    reused block after block (fresh large arrays per block would cost page faults), except ``idle``
+    and ``idle_N``: the compiled path hands out their rows as the samples' arrays, so each block
+    gets new ones.
 
     ``noise`` (B, 368, 3) standard normals; ``bits`` (B, 368, 3) uint16 the drift innovations'
     random bits; ``i`` the next sample (B: the block is used up); for the samples ``i..B-1``,
@@ -271,6 +274,7 @@ class _Ahead:
         """Draw the next block: the noise normals, then the innovations' bits (4 per raw 64-bit draw)."""
         rng.standard_normal(out=self.noise)
         self.bits.reshape(-1)[:] = rng.bit_generator.random_raw(self.bits.size // 4).view(np.uint16)
+        self.idle, self.idle_N = np.empty_like(self.idle), np.empty_like(self.idle_N)
         self.i, self.idle_at, self.idle_end, self.dt = 0, 0, 0, None
 
 
@@ -379,6 +383,7 @@ class Transducer:
         costs no arithmetic.
         """
         f = _checked_forces(forces_N)
+        self.state.hot = None
         if not f.any():
             self.state.hyst = np.zeros((N_TAXELS, 3))
             return self.state.hyst, False
@@ -491,7 +496,7 @@ class Transducer:
         if not loaded:  # y == 0: the unloaded reading
             if not ah.idle_at <= i < ah.idle_end:
                 self._idle(ah, i)
-            return ah.idle[i].copy(), ah.idle_N[i].copy()
+            return ah.idle[i], ah.idle_N[i]  # rows of this block's own buffers: never written again
         c = y + ah.rest[i]
         np.rint(c, out=c)
         np.clip(c, 0, 0xFFFF, out=c)
@@ -499,6 +504,20 @@ class Transducer:
         c -= self.baseline
         c /= self.nominal_sensitivity
         return counts, c
+
+    def sample_unloaded(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sample` of an all-zero field (the same readings and state), without its arithmetic:
+        the play operator's state becomes zero and the sample is the rest reading drawn ahead."""
+        st = self.state
+        if st.hot is None or st.hot.any():
+            st.hyst = np.zeros((N_TAXELS, 3))
+            if st.hot is not None:
+                st.hot[:] = False
+        ah = self._ahead
+        i = self._advance(t_s)
+        if not ah.idle_at <= i < ah.idle_end:
+            self._idle(ah, i)
+        return ah.idle[i], ah.idle_N[i]
 
     def kernel_args(self, t_s: float) -> tuple | None:
         """The transducer's arguments of :func:`kernels.transduce_sample` (after the forces) and
@@ -508,9 +527,14 @@ class Transducer:
         if not self._use_kernels():
             return None
         i = self._advance(t_s)
+        ah, st = self._ahead, self.state
+        if not ah.idle_at <= i < ah.idle_end:
+            self._idle(ah, i)
         perm3, blocks, maps, base, nom = self._kernel_maps()
-        return (perm3, blocks, maps, self.state.hyst, 0.5 * self.params.hysteresis_frac, self._ahead.rest, i, base,
-                nom)
+        if st.hot is None or len(st.hot) != len(blocks):
+            st.hot = np.ones(len(blocks), np.bool_)
+        return (perm3, blocks, maps, st.hyst, 0.5 * self.params.hysteresis_frac, ah.rest, i, base, nom, st.hot,
+                ah.idle[i], ah.idle_N[i])
 
     def _advance(self, t_s: float) -> int:
         """Take the sample at ``t_s`` s: the time step since the last one (to 1 ns), the next row of the
