@@ -5,9 +5,9 @@ steps (here 240 Hz physics and a 20 Hz control tick, one sensor sample per tick,
 World sets its own ``substeps_per_tick``). The emulation is everything a sample costs: link
 poses, contact query, field, transducer (all 368 taxels).
 
-In the demonstrator trials the compiled kernels (:mod:`twin.tactile.kernels`) and the NumPy
-reference compute every sample side by side on the same state; each tick times the one that runs
-first (alternating), so both are measured right after physics, as in the control loop.
+The demonstrator trials run twice with the same seed: the control loop as it is (the compiled
+kernels of :mod:`twin.tactile.kernels` where available), then with the NumPy reference computing
+every sample as well, right after the physics, and compared with the compiled sample.
 """
 from __future__ import annotations
 
@@ -95,47 +95,59 @@ def _soft(spec, n_phys: int, n_emu: int) -> dict:
 
 def _world_trial(object_name: str, n_ticks: int) -> dict:
     """The real trial scene: the sim backend driven by the scripted demonstrator; per tick, the
-    physics (substeps_per_tick engine steps incl. the PD law), one full sensor sample and the same
-    sample by the NumPy reference (field and transducer), timed apart."""
+    physics (substeps_per_tick engine steps incl. the PD law) and one full sensor sample, timed apart.
+
+    Two passes over the same trial (same seed): the control loop as it runs (the sample alone), then
+    the same loop with the NumPy reference (field and transducer) computing each sample too, timed
+    where it runs right after the physics, and compared with the compiled sample. The reference's
+    array work evicts the caches the compiled sample uses, so timing both in one pass would charge
+    the compiled path for the reference's traffic."""
     from twin.backends import make_backend
     from twin.orchestrate.tasks import make_controller
 
-    with make_backend("sim") as b:
-        obs = b.reset(seed=0, scene=object_name)
-        ctrl = make_controller("demo", b.spec)
-        ctrl.reset(b.metadata())
-        w, sensor = b.world, b.sensor
-        ref_field = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, sensor.field.params, compiled=False)
-        tr = sensor.transducer
-        ref_tr = Transducer.from_params(tr.params, spec=b.spec, baseline=tr.baseline, seed=0)
-        ref_tr.compiled = False
-        phys = 0.0
-        spent = {"emu": [0.0, 0], "ref": [0.0, 0]}
-        worst = 0.0
-        lit = 0
-        for k in range(n_ticks):
-            b.command(ctrl.act(obs))
-            t0 = time.perf_counter()
-            for _ in range(w.substeps_per_tick):
-                w.step_physics()
-            phys += time.perf_counter() - t0
-            order = ("emu", "ref") if k % 2 == 0 else ("ref", "emu")
-            for j, name in enumerate(order):
+    out: dict = {}
+    for with_ref in (False, True):
+        with make_backend("sim") as b:
+            obs = b.reset(seed=0, scene=object_name)
+            ctrl = make_controller("demo", b.spec)
+            ctrl.reset(b.metadata())
+            w, sensor = b.world, b.sensor
+            if with_ref:
+                ref_field = ContactField(w.client_id, w.hand_id, w.link_index, b.spec, sensor.field.params,
+                                         compiled=False)
+                tr = sensor.transducer
+                ref_tr = Transducer.from_params(tr.params, spec=b.spec, baseline=tr.baseline, seed=0)
+                ref_tr.compiled = False
+            phys = spent = 0.0
+            worst = 0.0
+            lit = 0
+            for k in range(n_ticks):
+                b.command(ctrl.act(obs))
+                t0 = time.perf_counter()
+                for _ in range(w.substeps_per_tick):
+                    w.step_physics()
                 t1 = time.perf_counter()
-                if name == "emu":
-                    sample = sensor.sample_now(w.time_s)
-                else:
+                phys += t1 - t0
+                if with_ref:
                     ref_f = ref_field.compute(sensor._bodies())
                     ref_tr.sample(ref_f, w.time_s)
-                if j == 0:  # only the first after physics: the cost the control loop sees
-                    spent[name][0] += time.perf_counter() - t1
-                    spent[name][1] += 1
-            worst = max(worst, float(np.abs(sample.true_forces_N - ref_f).max()))
-            lit = max(lit, int((sample.forces_N[:, 2] > 0.01).sum()))
-            obs = b.observe()
-    emu, ref = (spent[n][0] / max(spent[n][1], 1) for n in ("emu", "ref"))
-    return {"physics_ms_per_tick": 1e3 * phys / n_ticks, "emulation_ms_per_sample": 1e3 * emu,
-            "reference_ms_per_sample": 1e3 * ref, "max_field_diff_N": worst, "taxels_lit": lit}
+                    spent += time.perf_counter() - t1
+                    sample = sensor.sample_now(w.time_s)
+                    worst = max(worst, float(np.abs(sample.true_forces_N - ref_f).max()))
+                else:
+                    sample = sensor.sample_now(w.time_s)
+                    spent += time.perf_counter() - t1
+                    lit = max(lit, int((sample.forces_N[:, 2] > 0.01).sum()))
+                obs = b.observe()
+        name = "reference" if with_ref else "emulation"
+        out[f"{name}_ms_per_sample"] = 1e3 * spent / n_ticks
+        out[f"{name}_physics_ms_per_tick"] = 1e3 * phys / n_ticks
+        if with_ref:
+            out["max_field_diff_N"] = worst
+        else:
+            out["taxels_lit"] = lit
+    out["physics_ms_per_tick"] = out.pop("emulation_physics_ms_per_tick")
+    return out
 
 
 def bench(quick: bool = False) -> dict:
@@ -159,8 +171,11 @@ def bench(quick: bool = False) -> dict:
         out[f"{name}_emulation_ms_per_sample"] = round(r["emulation_ms_per_sample"], 3)
         out[f"{name}_ratio_emulation_per_physics_tick"] = round(r["emulation_ms_per_sample"] / r["physics_ms_per_tick"], 3)
         out[f"{name}_reference_ms_per_sample"] = round(r["reference_ms_per_sample"], 3)
-        out[f"{name}_ratio_reference_per_physics_tick"] = round(r["reference_ms_per_sample"] / r["physics_ms_per_tick"], 3)
-        out[f"{name}_speedup_vs_reference"] = round(r["reference_ms_per_sample"] / r["emulation_ms_per_sample"], 2)
+        ref_ratio = r["reference_ms_per_sample"] / r["reference_physics_ms_per_tick"]
+        out[f"{name}_ratio_reference_per_physics_tick"] = round(ref_ratio, 3)
+        # per physics tick of each pass: the two passes ran apart
+        out[f"{name}_speedup_vs_reference"] = round(ref_ratio / (r["emulation_ms_per_sample"]
+                                                                 / r["physics_ms_per_tick"]), 2)
         out[f"{name}_max_field_diff_N"] = float(f"{r['max_field_diff_N']:.3g}")
         out[f"{name}_taxels_lit_max"] = r["taxels_lit"]
     out["target_ratio"] = 0.15

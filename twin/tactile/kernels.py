@@ -407,10 +407,11 @@ def rigid_field(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, dims: np
 @_jit
 def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray,
                band_half: float, rest: np.ndarray, baseline: np.ndarray, nominal: np.ndarray, hot: np.ndarray,
-               counts: np.ndarray, newtons: np.ndarray) -> None:
+               counts: np.ndarray, newtons: np.ndarray, touched: np.ndarray) -> None:
     """One transducer sample on flat (1104,) arrays (see :func:`transduce_sample`): ``counts`` and
     ``newtons`` hold the unloaded reading on entry and the reading on return; only the blocks that
-    carry load are computed. ``hyst`` and ``hot`` (nb,) bool (the block's play-operator state may be
+    carry load are computed (``touched`` (nb,) bool: the blocks whose forces may be non-zero; the
+    others are all zero). ``hyst`` and ``hot`` (nb,) bool (the block's play-operator state may be
     non-zero) are updated in place: an unloaded block's state is the band [0, 0], i.e. zero."""
     dmax = 0
     for b in range(blocks.shape[0]):
@@ -421,12 +422,13 @@ def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.
     for b in range(blocks.shape[0]):
         s, d, o = blocks[b, 0], blocks[b, 1], blocks[b, 2]
         nz = 0
-        for j in range(d):
-            x = f[perm3[s + j]]
-            if x != 0.0:
-                nz_j[nz] = j
-                nz_x[nz] = x
-                nz += 1
+        if touched[b]:
+            for j in range(d):
+                x = f[perm3[s + j]]
+                if x != 0.0:
+                    nz_j[nz] = j
+                    nz_x[nz] = x
+                    nz += 1
         if nz == 0:  # reads its rest reading (already in counts / newtons)
             if hot[b]:
                 for i in range(d):
@@ -455,23 +457,28 @@ def _transduce(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.
 
 
 @_jit
-def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray,
-                     band_half: float, rest: np.ndarray, i: int, baseline: np.ndarray, nominal: np.ndarray,
-                     hot: np.ndarray, counts: np.ndarray, newtons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, tblock: np.ndarray, maps_t: np.ndarray,
+                     hyst: np.ndarray, band_half: float, rest: np.ndarray, i: int, baseline: np.ndarray,
+                     nominal: np.ndarray, hot: np.ndarray, counts: np.ndarray, newtons: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """One transducer sample (see :meth:`twin.tactile.transducer.Transducer.sample`): counts (368, 3)
     uint16 and newtons (368, 3) N.
 
     ``f`` (368, 3) N, server order; ``perm3`` (1104,) the flat server index of each grouped component;
     ``blocks`` (nb, 3) int (start in the grouped order, size 3 m, start in the flat ``maps_t``),
-    ``maps_t`` flat LSB/N (each module block's (3 m, 3 m) map column-major); ``hyst`` (368, 3) the play
+    ``tblock`` (368,) int the block of each taxel, ``maps_t`` flat LSB/N (each module block's (3 m, 3 m) map column-major); ``hyst`` (368, 3) the play
     operator's state in counts above rest (updated in place), ``band_half`` = hysteresis_frac / 2;
     ``rest`` (B, 368, 3) counts (noise + baseline + drift) of the samples drawn ahead, ``i`` this
     sample's row; ``baseline``, ``nominal`` (1104,) counts and LSB/N; ``hot`` (nb,) bool per block: its
     play-operator state may be non-zero (updated in place); ``counts`` (368, 3) uint16 and ``newtons``
     (368, 3) N: this sample's unloaded reading, overwritten where a block carries load and returned.
     """
+    touched = np.zeros(blocks.shape[0], np.bool_)
+    for t in range(f.shape[0]):
+        if f[t, 0] != 0.0 or f[t, 1] != 0.0 or f[t, 2] != 0.0:
+            touched[tblock[t]] = True
     _transduce(f.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1), baseline,
-               nominal, hot, counts.reshape(-1), newtons.reshape(-1))
+               nominal, hot, counts.reshape(-1), newtons.reshape(-1), touched)
     return counts, newtons
 
 
@@ -479,27 +486,35 @@ def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, maps_
 def rigid_sample(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, dims: np.ndarray, loc: np.ndarray,
                  kern_t: np.ndarray, fr: np.ndarray, cell: np.ndarray, gidx: np.ndarray, cell_off: np.ndarray,
                  body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray, perm3: np.ndarray,
-                 blocks: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray, band_half: float, rest: np.ndarray,
+                 blocks: np.ndarray, tblock: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray, band_half: float,
+                 rest: np.ndarray,
                  i: int, baseline: np.ndarray, nominal: np.ndarray, hot: np.ndarray, counts: np.ndarray,
                  newtons: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`rigid_field` then :func:`transduce_sample` of its field, in one call (arguments as
     theirs): the field (368, 3) N, counts (368, 3) uint16 and newtons (368, 3) N."""
     out = _rigid(poses, frames, seg, dims, loc, kern_t, fr, cell, gidx, cell_off, body_rows, prm, act, anc)
+    touched = np.zeros(blocks.shape[0], np.bool_)  # the modules of the loaded segments' taxels
+    for k in range(seg.shape[0]):
+        for w in range(seg[k, 4]):
+            touched[tblock[gidx[seg[k, 5] + w]]] = True
     _transduce(out.reshape(-1), perm3, blocks, maps_t, hyst.reshape(-1), band_half, rest[i].reshape(-1), baseline,
-               nominal, hot, counts.reshape(-1), newtons.reshape(-1))
+               nominal, hot, counts.reshape(-1), newtons.reshape(-1), touched)
     return out, counts, newtons
 
 
 @_jit
 def predict_block(bits: np.ndarray, noise: np.ndarray, drift: np.ndarray, rest: np.ndarray, i: int,
                   d0: np.ndarray, a: float, mul3: np.ndarray, off3: np.ndarray, std3: np.ndarray,
-                  baseline: np.ndarray, stepping: bool) -> None:
+                  baseline: np.ndarray, stepping: bool, idle: np.ndarray, idle_N: np.ndarray,
+                  nominal: np.ndarray) -> None:
     """Drift walk and rest readings of a noise block's samples ``i..B-1`` (see
     :meth:`twin.tactile.transducer.Transducer._predict`): ``bits`` (B, 1104) uint16 innovations,
     ``noise`` (B, 1104) standard normals, ``d0`` (1104,) LSB the drift before sample ``i``, ``a`` the
     decay per step, innovation = bits x ``mul3`` - ``off3`` per axis (LSB), ``std3`` the noise std per
     axis (LSB), ``baseline`` (1104,) counts; without ``stepping`` the drift stays ``d0``. Writes
-    ``drift`` and ``rest`` (B, 1104) (noise + baseline + drift) for those samples."""
+    ``drift`` and ``rest`` (B, 1104) (noise + baseline + drift) for those samples, and their unloaded
+    readings: ``idle`` (B, 1104) uint16 counts (the rest reading rounded and clamped) and ``idle_N``
+    (B, 1104) N (through ``nominal`` (1104,) LSB/N)."""
     B, n = noise.shape
     d = d0.copy()
     for k in range(i, B):  # sample by sample: contiguous rows
@@ -508,7 +523,11 @@ def predict_block(bits: np.ndarray, noise: np.ndarray, drift: np.ndarray, rest: 
             if stepping:
                 d[e] = d[e] * a + (bits[k, e] * mul3[ax] - off3[ax])
             drift[k, e] = d[e]
-            rest[k, e] = noise[k, e] * std3[ax] + baseline[e] + d[e]
+            r = noise[k, e] * std3[ax] + baseline[e] + d[e]
+            rest[k, e] = r
+            c = min(max(np.rint(r), 0.0), 65535.0)
+            idle[k, e] = np.uint16(c)
+            idle_N[k, e] = (c - baseline[e]) / nominal[e]
 
 
 @_jit
@@ -705,7 +724,7 @@ def warm_up() -> float:
              np.zeros(W, np.int64), np.zeros((9, 2)), np.zeros(1, np.int64),
              np.array([4e-3, 1e-4, 2000.0, 2000.0, 1.0, 1.0]), np.zeros((1, 369), np.bool_), np.zeros((1, 3, 369)))
     rigid_field(*field)
-    maps = (np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(9))
+    maps = (np.arange(3), np.array([[0, 3, 0]], np.int64), np.zeros(368, np.int64), np.zeros(9))
     hot = np.zeros(1, np.bool_)
     rigid_sample(*field, *maps, np.zeros((368, 3)), 0.01, np.zeros((1, 368, 3)), 0, np.zeros(1104), np.ones(1104), hot,
                  np.zeros((368, 3), np.uint16), np.zeros((368, 3)))
@@ -715,7 +734,8 @@ def warm_up() -> float:
     q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     taxel_poses(q, np.zeros(1, np.int64), np.zeros((1, 3, 4)), np.zeros((1, 3)), np.zeros((1, 3, 3)))
     b2 = np.zeros((1, 3))
-    predict_block(np.zeros((1, 3), np.uint16), b2, b2.copy(), b2.copy(), 0, z, 1.0, z, z, z, z, True)
+    predict_block(np.zeros((1, 3), np.uint16), b2, b2.copy(), b2.copy(), 0, z, 1.0, z, z, z, z, True,
+                  np.zeros((1, 3), np.uint16), b2.copy(), np.ones(3))
     tet = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     one = np.array([0, 1], np.int64)
     soft_field(tet, np.array([[0, 1, 2, 3]], np.int64), np.eye(3)[None], np.array([1.0 / 6.0]), np.ones(13),

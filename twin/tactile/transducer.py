@@ -456,8 +456,9 @@ class Transducer:
 
     def _kernel_maps(self) -> tuple[np.ndarray, ...]:
         """:meth:`_blocks` for :func:`kernels.transduce_sample`: ``perm3`` (1104,), ``blocks`` (nb, 3)
-        int64 (start in the grouped order, 3 m, start in ``maps``), the flat maps (each block's
-        column-major), and the flat baseline and nominal sensitivity (1104,) (cached with them)."""
+        int64 (start in the grouped order, 3 m, start in ``maps``), the block of each taxel (368,), the
+        flat maps (each block's column-major), and the flat baseline and nominal sensitivity (1104,)
+        (cached with them)."""
         blk = self._blk_cache or self._blocks()
         hit = getattr(self, "_kern_cache", None)
         if hit is None or hit[0] is not blk:
@@ -468,8 +469,12 @@ class Transducer:
                     rows.append((s + b * d, d, off))
                     off += d * d
                 flat.append(maps.transpose(0, 2, 1).reshape(-1))
+            tblock = np.empty(N_TAXELS, np.int64)
+            for b, (s, d, _) in enumerate(rows):
+                tblock[perm3[s:s + d:3] // 3] = b
             hit = self._kern_cache = (blk, np.ascontiguousarray(perm3, dtype=np.int64),
-                                      np.array(rows, np.int64).reshape(-1, 3), np.ascontiguousarray(np.concatenate(flat)),
+                                      np.array(rows, np.int64).reshape(-1, 3), tblock,
+                                      np.ascontiguousarray(np.concatenate(flat)),
                                       np.ascontiguousarray(self.baseline, dtype=float).reshape(-1),
                                       np.ascontiguousarray(self.nominal_sensitivity, dtype=float).reshape(-1))
         return hit[1:]
@@ -530,10 +535,10 @@ class Transducer:
         ah, st = self._ahead, self.state
         if not ah.idle_at <= i < ah.idle_end:
             self._idle(ah, i)
-        perm3, blocks, maps, base, nom = self._kernel_maps()
+        perm3, blocks, tblock, maps, base, nom = self._kernel_maps()
         if st.hot is None or len(st.hot) != len(blocks):
             st.hot = np.ones(len(blocks), np.bool_)
-        return (perm3, blocks, maps, st.hyst, 0.5 * self.params.hysteresis_frac, ah.rest, i, base, nom, st.hot,
+        return (perm3, blocks, tblock, maps, st.hyst, 0.5 * self.params.hysteresis_frac, ah.rest, i, base, nom, st.hot,
                 ah.idle[i], ah.idle_N[i])
 
     def _advance(self, t_s: float) -> int:
@@ -568,12 +573,13 @@ class Transducer:
         if self._use_kernels():
             a, s = self._drift_step(dt_s) if dt_s > 0 else (1.0, np.zeros(3))
             B = len(ah.noise)
+            maps = self._kernel_maps()
             kernels.predict_block(ah.bits.reshape(B, -1), ah.noise.reshape(B, -1), ah.drift.reshape(B, -1),
                                   ah.rest.reshape(B, -1), i, np.ascontiguousarray(self.state.drift).reshape(-1), a,
                                   s * UNIFORM_SCALE, s * (UNIFORM_SCALE * UNIFORM_MID),
                                   np.array([prm.noise_std_x_LSB, prm.noise_std_y_LSB, prm.noise_std_z_LSB]),
-                                  self._kernel_maps()[3], dt_s > 0)
-            ah.dt, ah.idle_at, ah.idle_end = dt_s, 0, 0
+                                  maps[4], dt_s > 0, ah.idle.reshape(B, -1), ah.idle_N.reshape(B, -1), maps[5])
+            ah.dt, ah.idle_at, ah.idle_end = dt_s, i, B  # the unloaded readings too
             return
         if dt_s > 0:
             a, s = self._drift_step(dt_s)
