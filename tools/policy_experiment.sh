@@ -2,7 +2,8 @@
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
 #   bash tools/policy_experiment.sh [collect|collect-recovery|collect-first|train|ablations|export|tables|all]   (default: all)
-#   bash tools/policy_experiment.sh longer|closed-loop|collect-more   (the comparisons of docs/results/policy.md; not in all)
+#   bash tools/policy_experiment.sh longer|closed-loop|collect-more|collect-causal|causal   (the comparisons of
+#   docs/results/policy.md; not in all)
 # Seeds: training scenes from 2000, validation scenes 1000-1015 (the training configs' eval_scenes),
 # reported tables from seed 5000 (no tuning or training saw them). WORKERS=2 by default.
 set -euo pipefail
@@ -52,6 +53,15 @@ if [[ $step == collect-more ]]; then
   twin collect --out $R/long --objects pet_bottle_bag --orientations 45 90 135 --seed-list $(seq 2008 2015) \
     --option attempts=3 "${C[@]}"
 fi
+if [[ $step == collect-causal ]]; then
+  # The box's 135° scenes of the default and recovery sets again, demonstrated causally
+  # (training/demo_causal*.toml: the thumb waits for the touch), for training/sim_causal_vit_lstm.toml.
+  C=(--option attempts=3 --orientations 135 --workers "$W")
+  twin collect --out data/causal_demo/long --objects corrugated_box --seed-list $(seq 2000 2011) \
+    --demo-config training/demo_causal.toml "${C[@]}"
+  twin collect --out data/causal_recovery/long --objects corrugated_box --seed-list $(seq 2000 2039) \
+    --demo-config training/demo_causal_recovery.toml "${C[@]}"
+fi
 if [[ $step == collect-first || $step == all ]]; then
   # The box demonstrated by the demonstrator's first version (training/demo_first.toml), default and
   # recovery sets, same scenes: the training configs' box source (data/sim_*/long) reads these too.
@@ -81,6 +91,9 @@ if [[ $step == longer ]]; then  # the shipped recipe on a 2400-step schedule
 fi
 if [[ $step == closed-loop ]]; then  # 60 steps from the shipped policy with the run-time input mixing
   train training/sim_recovery_vit_lstm_closed_loop.toml
+fi
+if [[ $step == causal ]]; then  # the shipped recipe with the 135° demonstrations of collect-causal
+  train training/sim_causal_vit_lstm.toml
 fi
 if [[ $step == export || $step == all ]]; then
   twin export-policy "$RUN/best.pt" --out policies/vit_lstm_sim \

@@ -194,6 +194,9 @@ def test_every_shipped_experiment_config_loads():
     first = load_config(DemoConfig, TRAINING / "demo_first.toml")
     first_rec = load_config(DemoConfig, TRAINING / "demo_first_recovery.toml")
     assert first_rec.leader.noise_rad == demo.leader.noise_rad and first_rec.grasp == first.grasp
+    causal, causal_rec = (load_config(DemoConfig, TRAINING / f"{n}.toml") for n in ("demo_causal", "demo_causal_recovery"))
+    assert not causal.thumb.near_end_first and DemoConfig().thumb.near_end_first
+    assert causal_rec.leader == demo.leader and causal_rec.thumb == causal.thumb
     kinds = {}
     for f in sorted(TRAINING.glob("*.toml")):
         if not f.name.startswith("demo_"):  # demo_*.toml: demonstrator settings, the rest training configs
