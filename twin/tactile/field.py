@@ -820,7 +820,7 @@ class ContactField:
         ``full``: also the NumPy reference's arrays (``local4`` ... ``fidx3``); None: where the
         reference path will use them (the compiled kernel reads the field's per-link arrays instead,
         so its plans are a few small arrays)."""
-        L, n1 = len(self.links), self.n + _ROW_PAD
+        L = len(self.links)
         seg_slot = [k % L for k in keys]
         seg_body = [k // L for k in keys]
         seg_links = tuple(int(self.links[s]) for s in seg_slot)
@@ -852,7 +852,7 @@ class ContactField:
                      has_palm=has_palm, bodies=bodies, geoms=geoms, rows=tuple(rowmap[j] for j in bodies),
                      compiled=compiled, seg=seg, frames=frames, kdims=kdims,
                      row_arr=np.array([rowmap[j] for j in bodies], np.int64))
-        plan = _Plan(**light, **(self._plan_arrays(seg_slot, seg_body, rigid, geoms, rowmap) if full else
+        plan = _Plan(**light, **(self._plan_arrays(seg_slot, seg_body, bodies, rigid, geoms, rowmap) if full else
                                  dict.fromkeys(_REFERENCE_FIELDS)))
         plans = self._plans_for(rigid)
         if len(plans) >= _PLAN_CACHE_MAX:
@@ -864,8 +864,8 @@ class ContactField:
         """``plan`` with the NumPy reference's arrays (built and cached in its place if it lacks them)."""
         return plan if plan.local4 is not None else self._plan(plan.keys, rigid, full=True)
 
-    def _plan_arrays(self, seg_slot: list[int], seg_body: list[int], rigid: list[BodyRef], geoms: dict,
-                     rowmap: dict) -> dict:
+    def _plan_arrays(self, seg_slot: list[int], seg_body: list[int], bodies: tuple[int, ...], rigid: list[BodyRef],
+                     geoms: dict, rowmap: dict) -> dict:
         """The NumPy reference's fields of :class:`_Plan` (``local4`` ... ``fidx3``)."""
         n1 = self.n + _ROW_PAD
         K, W = len(seg_slot), max(len(self._slot_idx[s]) for s in seg_slot)
@@ -884,7 +884,6 @@ class ContactField:
             mu[k, :n] = fr * rigid[j].friction
             cell[k, :n] = self.cell_m[idx]
         valid = gidx < self.n
-        bodies = tuple(sorted(set(seg_body)))
         seg_row = np.array([rowmap[j] for j in seg_body], np.int64)
         # signed-distance runs: consecutive bodies with one analytic shape of the same kind share a call
         runs: list[list] = []

@@ -518,11 +518,16 @@ class Transducer:
             st.hyst = np.zeros((N_TAXELS, 3))
             if st.hot is not None:
                 st.hot[:] = False
-        ah = self._ahead
+        ah, i = self._ahead, self._advance_idle(t_s)
+        return ah.idle[i], ah.idle_N[i]
+
+    def _advance_idle(self, t_s: float) -> int:
+        """:meth:`_advance`, with that sample's unloaded reading made ready (``_ahead.idle[i]``)."""
         i = self._advance(t_s)
+        ah = self._ahead
         if not ah.idle_at <= i < ah.idle_end:
             self._idle(ah, i)
-        return ah.idle[i], ah.idle_N[i]
+        return i
 
     def kernel_args(self, t_s: float) -> tuple | None:
         """The transducer's arguments of :func:`kernels.transduce_sample` (after the forces) and
@@ -531,10 +536,8 @@ class Transducer:
         in place); None (nothing advanced) where the compiled kernels are not used."""
         if not self._use_kernels():
             return None
-        i = self._advance(t_s)
+        i = self._advance_idle(t_s)
         ah, st = self._ahead, self.state
-        if not ah.idle_at <= i < ah.idle_end:
-            self._idle(ah, i)
         perm3, blocks, tblock, maps, base, nom = self._kernel_maps()
         if st.hot is None or len(st.hot) != len(blocks):
             st.hot = np.ones(len(blocks), np.bool_)
