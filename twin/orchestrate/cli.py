@@ -262,8 +262,8 @@ def load_demo_config_arg(path: Path, controller: str, verb: str) -> DemoConfig:
     from twin.config import ConfigError, load_config
     from twin.control.demo import DemoConfig
 
-    if controller != "demo":
-        raise UsageError("--demo-config", f"applies to --controller demo, not {controller!r}")
+    if controller not in ("demo", "dagger"):
+        raise UsageError("--demo-config", f"applies to --controller demo or dagger, not {controller!r}")
     _existing_file(path, "--demo-config", "demonstrator config file")
     try:
         return load_config(DemoConfig, path)

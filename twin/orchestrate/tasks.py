@@ -22,17 +22,18 @@ from twin.sim.config import SceneConfig
 from twin.sim.objects import load_object_spec, object_source
 from twin.sim.world import SimulationDiverged
 
-CONTROLLERS = ("demo", "hold", "replay", "policy")
+CONTROLLERS = ("demo", "hold", "replay", "policy", "dagger")
 
 
 def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = None,
                     trial: str | os.PathLike | None = None, closed_loop_ratio: float = 0.5,
-                    device: str = "cpu", demo: dict[str, Any] | None = None):
+                    device: str = "cpu", demo: dict[str, Any] | None = None, expert_share: float = 0.0):
     """A controller by name: ``demo`` (scripted demonstrator; ``demo`` overrides ``DemoConfig`` fields as
     ``{table: {field: value}}`` or the flat keys of ``twin.control.demo.FLAT_KEYS``),
     ``hold`` (home pose), ``replay`` (open-loop leader joints of ``trial``), ``policy`` (a trained
-    ``checkpoint``)."""
-    if demo and name != "demo":
+    ``checkpoint``), ``dagger`` (that policy drives, blended with the demonstrator by ``expert_share``; the
+    demonstrator's command is the label: ``twin.control.dagger``)."""
+    if demo and name not in ("demo", "dagger"):
         raise ValueError(f"demonstrator options given for controller {name!r}")
     if name == "demo":
         return ScriptedDemonstrator(spec, config_from_dict(DemoConfig, demo or {}, "demo options"))
@@ -48,6 +49,15 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
         from twin.learn.policy import load_policy  # torch: imported only when a policy runs
 
         return load_policy(checkpoint, closed_loop_ratio=closed_loop_ratio, device=device)
+    if name == "dagger":
+        if checkpoint is None:
+            raise ValueError("controller 'dagger' needs a policy checkpoint to label (--checkpoint)")
+        from twin.control.dagger import DAggerController
+        from twin.learn.policy import load_policy
+
+        expert = ScriptedDemonstrator(spec, config_from_dict(DemoConfig, demo or {}, "demo options"))
+        learner = load_policy(checkpoint, closed_loop_ratio=closed_loop_ratio, device=device)
+        return DAggerController(learner, expert, expert_share, learner_name=str(checkpoint))
     raise ValueError(f"unknown controller {name!r}; expected one of {CONTROLLERS}")
 
 
@@ -94,10 +104,10 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
     """Run one sim trial; returns the Trial with ``meta.success`` filled (when ``evaluate``).
 
     ``options``: ``backend`` and ``scene`` (field overrides), ``demo`` (DemoConfig field overrides),
-    ``checkpoint``, ``trial``, ``closed_loop_ratio``, ``attempts`` (demo only: a search that reruns the
-    same scene with ``demo_variant`` 1, 2, ... until one succeeds, at most this many runs in all; the trial
-    returned is the first success, or the last run that did not diverge (a run whose soft object diverges
-    is a failed attempt; if every run diverges, the last ``SimulationDiverged`` is raised), and
+    ``checkpoint``, ``trial``, ``closed_loop_ratio``, ``expert_share`` (dagger), ``attempts`` (demo only: a
+    search that reruns the same scene with ``demo_variant`` 1, 2, ... until one succeeds, at most this many
+    runs in all; the trial returned is the first success, or the last run that did not diverge (a run whose
+    soft object diverges is a failed attempt; if every run diverges, the last ``SimulationDiverged`` is raised), and
     ``meta.extra["demo_attempts"]`` lists each run's overrides and result)."""
     options = dict(options or {})
     attempts = int(options.pop("attempts", 1))
@@ -136,7 +146,7 @@ def _run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, c
         ctrl = make_controller(controller, backend.spec, checkpoint=options.get("checkpoint"),
                                trial=options.get("trial"),
                                closed_loop_ratio=float(options.get("closed_loop_ratio", 0.5)),
-                               demo=options.get("demo"))
+                               demo=options.get("demo"), expert_share=float(options.get("expert_share", 0.0)))
         on_tick = None
         if early_table_retract_tick is not None:
             def on_tick(k, obs, cmd):  # the "table leaves before the grasp" failure case
