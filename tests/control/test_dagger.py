@@ -6,6 +6,7 @@ import pytest
 
 from twin.assets import shipped_policy
 from twin.control.dagger import DAggerController
+from twin.control.demo import TICK_S, DemoConfig, LeaderMotion
 from twin.core.trial import read_trial
 from twin.orchestrate.plan import TrialTask
 from twin.orchestrate.tasks import run_sim_trial, run_trial_task
@@ -72,6 +73,14 @@ def test_labelled_rollouts_of_the_shipped_policy_in_the_sim(tmp_path):
     assert learner_only.meta.extra["controller_log"]  # the demonstrator's decisions
     label = learner_only.leader_target_rad
     assert label is learner_only.leader_label_rad and np.abs(label - learner_only.leader_rad).max() > 0.05
+    # each label is a step a person could take from the command sent the tick before (LeaderConfig's bound)
+    vmax = DemoConfig().leader.max_vel_rad_s * TICK_S
+    assert np.abs(label[1:] - learner_only.leader_rad[:-1]).max() <= vmax + 1e-6
+    own = run_sim_trial(*scene, "dagger", ticks=ticks, evaluate=False,
+                        options={"checkpoint": ckpt, "expert_share": 0.0, "label_from_sent": False})
+    np.testing.assert_array_equal(own.leader_rad, policy.leader_rad)
+    # without it, the demonstrator's own trajectory: labels a step no person could take from the hand's leader
+    assert np.abs(own.leader_label_rad[1:] - own.leader_rad[:-1]).max() > vmax + 0.05
     expert_only = run_sim_trial(*scene, "dagger", ticks=ticks, evaluate=False,
                                 options={"checkpoint": ckpt, "expert_share": 1.0})
     np.testing.assert_allclose(expert_only.leader_rad, demo.leader_rad, atol=1e-6)  # float32 in both files
@@ -81,3 +90,22 @@ def test_labelled_rollouts_of_the_shipped_policy_in_the_sim(tmp_path):
 def test_dagger_needs_a_checkpoint():
     with pytest.raises(ValueError, match="checkpoint"):
         run_sim_trial("corrugated_box", 90.0, 0, "dagger", ticks=2, evaluate=False)
+
+
+def test_the_leader_motion_moves_on_from_the_command_sent(hand):
+    cfg = DemoConfig().leader
+    vmax, amax = cfg.max_vel_rad_s * TICK_S, cfg.max_acc_rad_s2 * TICK_S ** 2
+    m = LeaderMotion(cfg, hand)
+    q0 = hand.home_rad.copy()
+    first = m.step(q0 + 1.0, q0)
+    sent = first + 0.05  # another controller sent this instead
+    m.moved_to(sent)
+    nxt = m.step(q0 + 1.0, q0)
+    step_in, step_out = sent - q0, nxt - sent
+    assert np.abs(step_out).max() <= vmax + 1e-12
+    assert (np.abs(step_out - step_in) <= amax + 1e-12).all()  # its speed changes from the step into ``sent``
+    assert (step_out > vmax / 2).all()  # and goes on toward the plan: it does not start again from rest
+    m.moved_to(nxt)  # its own command: nothing changes
+    again = LeaderMotion(cfg, hand)
+    again.step(q0 + 1.0, q0), again.moved_to(sent), again.step(q0 + 1.0, q0)
+    np.testing.assert_array_equal(m.step(q0 + 1.0, q0), again.step(q0 + 1.0, q0))

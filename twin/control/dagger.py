@@ -15,7 +15,12 @@ Each tick, with ``b = expert_share``::
 ``b = 0`` is the learner's own rollout; ``b = 1`` is the expert alone. A blend, not a per-tick coin:
 a coin would switch between two commands up to a radian apart from one tick to the next, which no
 hand in a glove does. The scripted demonstrator reads the true state at every tick and plans from it,
-so it can label any state the learner reaches. Never imports PyBullet (nor torch: the learner is any
+so it can label any state the learner reaches. Its command moves at a person's speed
+(``LeaderMotion``); with ``label_from_sent`` (default) each tick's moves on from the command that went
+out, not from its own last one, so the label is the step a person would take from where the hand's
+leader is. Without it, the label follows the demonstrator's own trajectory, which can lie half a radian
+from the hand's: a target the learner cannot infer from what it sees (measured: the leader loss of a
+fine-tune on such labels stayed at ~0.5, against 0.14 on demonstrations). Never imports PyBullet (nor torch: the learner is any
 ``Controller``).
 """
 from __future__ import annotations
@@ -36,6 +41,9 @@ class DAggerConfig:
     expert_share: float = 0.0  # b in [0, 1]: sent = b * expert + (1 - b) * learner
     learner: str = ""  # e.g. the policy checkpoint's path
     expert: Any = None  # the expert's own settings (e.g. the demonstrator's DemoConfig)
+    # the expert's command moves on from the command sent (an expert with a ``sent`` method: the
+    # demonstrator), not from its own last one
+    label_from_sent: bool = True
 
     def validate(self) -> None:
         if not 0.0 <= self.expert_share <= 1.0:
@@ -51,10 +59,11 @@ class DAggerController:
     name = "dagger"
 
     def __init__(self, learner: Controller, expert: Controller, expert_share: float = 0.0,
-                 learner_name: str = "") -> None:
+                 learner_name: str = "", label_from_sent: bool = True) -> None:
         self.learner = learner
         self.expert = expert
-        self.config = DAggerConfig(float(expert_share), str(learner_name), getattr(expert, "config", None))
+        self.config = DAggerConfig(float(expert_share), str(learner_name), getattr(expert, "config", None),
+                                   bool(label_from_sent))
         self.config.validate()
         self.label_rad: np.ndarray | None = None
 
@@ -75,4 +84,7 @@ class DAggerController:
         learner_cmd = np.asarray(self.learner.act(obs), dtype=np.float64).reshape(16)
         b = self.config.expert_share
         self.label_rad = expert_cmd.copy()
-        return b * expert_cmd + (1.0 - b) * learner_cmd
+        sent = b * expert_cmd + (1.0 - b) * learner_cmd
+        if self.config.label_from_sent and hasattr(self.expert, "sent"):
+            self.expert.sent(sent)  # its next command starts from the one that went out
+        return sent

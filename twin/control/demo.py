@@ -468,6 +468,17 @@ class LeaderMotion:
         self._leader: np.ndarray | None = None  # (16,) rad: the last command sent
         self._vel = np.zeros(16)  # (16,) rad per tick: its last step
 
+    def moved_to(self, sent_rad: np.ndarray) -> None:
+        """The command that actually went out this tick was ``sent_rad`` (16,) rad (another controller
+        drove): the motion continues from there, its last step being the one to it (within the speed bound)."""
+        sent = np.asarray(sent_rad, dtype=np.float64).reshape(16)
+        if self._leader is not None and np.array_equal(sent, self._leader):
+            return  # its own command went out
+        if self._leader is not None:  # this tick's step started from the command before: _leader - _vel
+            vmax = self.config.max_vel_rad_s * TICK_S if self.config.max_vel_rad_s > 0 else np.inf
+            self._vel = np.clip(sent - (self._leader - self._vel), -vmax, vmax)
+        self._leader = sent.copy()
+
     def step(self, plan_rad: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
         """The (16,) rad command of this tick toward ``plan_rad`` (16,) rad; ``q_rad`` (16,) rad, the hand's
         joints, is where the first command starts from rest. A 0 bound is no bound: the plan as it is."""
@@ -543,6 +554,12 @@ class ScriptedDemonstrator:
         self._noise = np.zeros(16)
         seed = int(self.info.get("seed", 0) or 0)
         self._noise_rng = np.random.default_rng([NOISE_STREAM, seed if seed >= 0 else 0])
+
+    def sent(self, cmd_rad: np.ndarray) -> None:
+        """Another controller drove this tick and sent ``cmd_rad`` (16,) rad, not the command ``act``
+        returned: the next command continues from it (``LeaderMotion.moved_to``), as a person's hand would
+        from where it is."""
+        self.leader.moved_to(cmd_rad)
 
     def _perturb(self, cmd: np.ndarray) -> np.ndarray:
         """``cmd`` (16,) rad with this tick's perturbation added (``leader.noise_rad``), inside the limits."""

@@ -27,7 +27,8 @@ CONTROLLERS = ("demo", "hold", "replay", "policy", "dagger")
 
 def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = None,
                     trial: str | os.PathLike | None = None, closed_loop_ratio: float = 0.5,
-                    device: str = "cpu", demo: dict[str, Any] | None = None, expert_share: float = 0.0):
+                    device: str = "cpu", demo: dict[str, Any] | None = None, expert_share: float = 0.0,
+                    label_from_sent: bool = True):
     """A controller by name: ``demo`` (scripted demonstrator; ``demo`` overrides ``DemoConfig`` fields as
     ``{table: {field: value}}`` or the flat keys of ``twin.control.demo.FLAT_KEYS``),
     ``hold`` (home pose), ``replay`` (open-loop leader joints of ``trial``), ``policy`` (a trained
@@ -57,7 +58,8 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
 
         expert = ScriptedDemonstrator(spec, config_from_dict(DemoConfig, demo or {}, "demo options"))
         learner = load_policy(checkpoint, closed_loop_ratio=closed_loop_ratio, device=device)
-        return DAggerController(learner, expert, expert_share, learner_name=str(checkpoint))
+        return DAggerController(learner, expert, expert_share, learner_name=str(checkpoint),
+                                label_from_sent=label_from_sent)
     raise ValueError(f"unknown controller {name!r}; expected one of {CONTROLLERS}")
 
 
@@ -104,11 +106,12 @@ def run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, co
     """Run one sim trial; returns the Trial with ``meta.success`` filled (when ``evaluate``).
 
     ``options``: ``backend`` and ``scene`` (field overrides), ``demo`` (DemoConfig field overrides),
-    ``checkpoint``, ``trial``, ``closed_loop_ratio``, ``expert_share`` (dagger), ``attempts`` (demo only: a
-    search that reruns the same scene with ``demo_variant`` 1, 2, ... until one succeeds, at most this many
-    runs in all; the trial returned is the first success, or the last run that did not diverge (a run whose
-    soft object diverges is a failed attempt; if every run diverges, the last ``SimulationDiverged`` is raised), and
-    ``meta.extra["demo_attempts"]`` lists each run's overrides and result)."""
+    ``checkpoint``, ``trial``, ``closed_loop_ratio``, ``expert_share`` and ``label_from_sent`` (dagger),
+    ``attempts`` (demo only: a search that reruns the same scene with ``demo_variant`` 1, 2, ... until one
+    succeeds, at most this many runs in all; the trial returned is the first success, or the last run that
+    did not diverge (a run whose soft object diverges is a failed attempt; if every run diverges, the last
+    ``SimulationDiverged`` is raised), and ``meta.extra["demo_attempts"]`` lists each run's overrides and
+    result)."""
     options = dict(options or {})
     attempts = int(options.pop("attempts", 1))
     if attempts < 1:
@@ -146,7 +149,8 @@ def _run_sim_trial(object_name: str, orientation_deg: float | None, seed: int, c
         ctrl = make_controller(controller, backend.spec, checkpoint=options.get("checkpoint"),
                                trial=options.get("trial"),
                                closed_loop_ratio=float(options.get("closed_loop_ratio", 0.5)),
-                               demo=options.get("demo"), expert_share=float(options.get("expert_share", 0.0)))
+                               demo=options.get("demo"), expert_share=float(options.get("expert_share", 0.0)),
+                               label_from_sent=bool(options.get("label_from_sent", True)))
         on_tick = None
         if early_table_retract_tick is not None:
             def on_tick(k, obs, cmd):  # the "table leaves before the grasp" failure case
