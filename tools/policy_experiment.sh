@@ -2,7 +2,7 @@
 # The shipped ViT-LSTM policy, end to end: dataset, training, export, the paper's tables in simulation.
 # Each step resumes where it stopped (collect skips finished trial files, train --resume continues).
 #   bash tools/policy_experiment.sh [collect|collect-recovery|collect-first|train|ablations|export|tables|all]   (default: all)
-#   bash tools/policy_experiment.sh longer|closed-loop|collect-more|collect-causal|causal|collect-dagger|dagger|dagger2
+#   bash tools/policy_experiment.sh longer|closed-loop|collect-more|collect-causal|causal|collect-dagger|dagger
 #   (the comparisons of
 #   docs/results/policy.md; not in all)
 # Seeds: training scenes from 2000, validation scenes 1000-1015 (the training configs' eval_scenes),
@@ -67,8 +67,8 @@ if [[ $step == collect-dagger ]]; then
   # Labelled rollouts of the shipped policy (twin.control.dagger): the policy drives, alone (expert_share 0)
   # or blended half and half with the demonstrator, and the demonstrator's command at each tick is the
   # label. New training scenes; failures are kept (the labels are what matters), for
-  # training/sim_dagger_vit_lstm.toml. LEARNER picks the policy to label and FIRST_SEED its scenes: the
-  # second round is LEARNER=runs/sim_dagger_vit_lstm/best.pt FIRST_SEED=2120 (training/sim_dagger2_vit_lstm.toml).
+  # training/sim_dagger_vit_lstm.toml. LEARNER picks the policy to label and FIRST_SEED its scenes (a later
+  # round: the fine-tuned policy on new seeds, e.g. LEARNER=runs/sim_dagger_vit_lstm/best.pt FIRST_SEED=2120).
   LEARNER=${LEARNER:-policies/vit_lstm_sim/policy.pt}
   S=${FIRST_SEED:-2100}
   D=data/dagger
@@ -114,9 +114,6 @@ if [[ $step == causal ]]; then  # the shipped recipe with the 135° demonstratio
 fi
 if [[ $step == dagger ]]; then  # the shipped policy fine-tuned on its labelled rollouts (collect-dagger)
   train training/sim_dagger_vit_lstm.toml
-fi
-if [[ $step == dagger2 ]]; then  # the second round, on the rollouts of both rounds
-  train training/sim_dagger2_vit_lstm.toml
 fi
 if [[ $step == export || $step == all ]]; then
   twin export-policy "$RUN/best.pt" --out policies/vit_lstm_sim \
