@@ -14,14 +14,16 @@ Each tick, with ``b = expert_share``::
 
 ``b = 0`` is the learner's own rollout; ``b = 1`` is the expert alone. A blend, not a per-tick coin:
 a coin would switch between two commands up to a radian apart from one tick to the next, which no
-hand in a glove does. The scripted demonstrator reads the true state at every tick and plans from it,
-so it can label any state the learner reaches. Its command moves at a person's speed
-(``LeaderMotion``); with ``label_from_sent`` (default) each tick's moves on from the command that went
-out, not from its own last one, so the label is the step a person would take from where the hand's
-leader is. Without it, the label follows the demonstrator's own trajectory, which can lie half a radian
-from the hand's: a target the learner cannot infer from what it sees (measured: the leader loss of a
-fine-tune on such labels stayed at ~0.5, against 0.14 on demonstrations). Never imports PyBullet (nor torch: the learner is any
-``Controller``).
+hand in a glove does. The expert's command moves at a person's speed (the demonstrator's
+``LeaderMotion``). With ``label_from_sent`` (default), each tick's command moves on from the command
+that went out, not from the expert's own last one, so the label is a step a person could take from
+where the hand's leader is. Without it, the label follows the demonstrator's own trajectory, up to a
+radian from the hand's, a target the learner cannot infer from what it sees.
+
+What the labels are worth depends on the expert. The scripted demonstrator plans each phase from the
+state at the phase's start and then follows a schedule, so its labels pull a learner back onto that
+schedule; fine-tuning the shipped policy on them did not help (docs/results/policy.md, "DAgger").
+Never imports PyBullet (nor torch: the learner is any ``Controller``).
 """
 from __future__ import annotations
 
