@@ -472,11 +472,11 @@ class LeaderMotion:
         """The command that actually went out this tick was ``sent_rad`` (16,) rad (another controller
         drove): the motion continues from there, its last step being the one to it (within the speed bound)."""
         sent = np.asarray(sent_rad, dtype=np.float64).reshape(16)
-        if self._leader is not None and np.array_equal(sent, self._leader):
-            return  # its own command went out
-        if self._leader is not None:  # this tick's step started from the command before: _leader - _vel
+        if self._leader is not None:
+            if np.array_equal(sent, self._leader):
+                return  # its own command went out
             vmax = self.config.max_vel_rad_s * TICK_S if self.config.max_vel_rad_s > 0 else np.inf
-            self._vel = np.clip(sent - (self._leader - self._vel), -vmax, vmax)
+            self._vel = np.clip(sent - (self._leader - self._vel), -vmax, vmax)  # the step began at _leader - _vel
         self._leader = sent.copy()
 
     def step(self, plan_rad: np.ndarray, q_rad: np.ndarray) -> np.ndarray:

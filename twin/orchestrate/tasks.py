@@ -54,10 +54,10 @@ def make_controller(name: str, spec, *, checkpoint: str | os.PathLike | None = N
         if checkpoint is None:
             raise ValueError("controller 'dagger' needs a policy checkpoint to label (--checkpoint)")
         from twin.control.dagger import DAggerController
-        from twin.learn.policy import load_policy
 
-        expert = ScriptedDemonstrator(spec, config_from_dict(DemoConfig, demo or {}, "demo options"))
-        learner = load_policy(checkpoint, closed_loop_ratio=closed_loop_ratio, device=device)
+        expert = make_controller("demo", spec, demo=demo)
+        learner = make_controller("policy", spec, checkpoint=checkpoint, closed_loop_ratio=closed_loop_ratio,
+                                  device=device)
         return DAggerController(learner, expert, expert_share, learner_name=str(checkpoint),
                                 label_from_sent=label_from_sent)
     raise ValueError(f"unknown controller {name!r}; expected one of {CONTROLLERS}")

@@ -466,8 +466,8 @@ def transduce_sample(f: np.ndarray, perm3: np.ndarray, blocks: np.ndarray, tbloc
 
     ``f`` (368, 3) N, server order; ``perm3`` (1104,) the flat server index of each grouped component;
     ``blocks`` (nb, 3) int (start in the grouped order, size 3 m, start in the flat ``maps_t``),
-    ``tblock`` (368,) int the block of each taxel, ``maps_t`` flat LSB/N (each module block's (3 m, 3 m) map column-major); ``hyst`` (368, 3) the play
-    operator's state in counts above rest (updated in place), ``band_half`` = hysteresis_frac / 2;
+    ``tblock`` (368,) int the block of each taxel, ``maps_t`` flat LSB/N (each module block's (3 m, 3 m)
+    map column-major); ``hyst`` (368, 3) the play operator's state in counts above rest (updated in place), ``band_half`` = hysteresis_frac / 2;
     ``rest`` (B, 368, 3) counts (noise + baseline + drift) of the samples drawn ahead, ``i`` this
     sample's row; ``baseline``, ``nominal`` (1104,) counts and LSB/N; ``hot`` (nb,) bool per block: its
     play-operator state may be non-zero (updated in place); ``counts`` (368, 3) uint16 and ``newtons``
@@ -487,9 +487,8 @@ def rigid_sample(poses: np.ndarray, frames: np.ndarray, seg: np.ndarray, dims: n
                  kern_t: np.ndarray, fr: np.ndarray, cell: np.ndarray, gidx: np.ndarray, cell_off: np.ndarray,
                  body_rows: np.ndarray, prm: np.ndarray, act: np.ndarray, anc: np.ndarray, perm3: np.ndarray,
                  blocks: np.ndarray, tblock: np.ndarray, maps_t: np.ndarray, hyst: np.ndarray, band_half: float,
-                 rest: np.ndarray,
-                 i: int, baseline: np.ndarray, nominal: np.ndarray, hot: np.ndarray, counts: np.ndarray,
-                 newtons: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 rest: np.ndarray, i: int, baseline: np.ndarray, nominal: np.ndarray, hot: np.ndarray,
+                 counts: np.ndarray, newtons: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`rigid_field` then :func:`transduce_sample` of its field, in one call (arguments as
     theirs): the field (368, 3) N, counts (368, 3) uint16 and newtons (368, 3) N."""
     out = _rigid(poses, frames, seg, dims, loc, kern_t, fr, cell, gidx, cell_off, body_rows, prm, act, anc)

@@ -497,11 +497,10 @@ class Transducer:
             return kernels.transduce_sample(f, *self.kernel_args(t_s))
         y, loaded = self._transduce(forces_N)
         ah = self._ahead
-        i = self._advance(t_s)
         if not loaded:  # y == 0: the unloaded reading
-            if not ah.idle_at <= i < ah.idle_end:
-                self._idle(ah, i)
+            i = self._advance_idle(t_s)
             return ah.idle[i], ah.idle_N[i]  # rows of this block's own buffers: never written again
+        i = self._advance(t_s)
         c = y + ah.rest[i]
         np.rint(c, out=c)
         np.clip(c, 0, 0xFFFF, out=c)
