@@ -158,6 +158,9 @@ def test_early_table_retract_fails():
 
 
 UNBOUNDED = {"leader": {"max_vel_rad_s": 0.0, "max_acc_rad_s2": 0.0}}  # the leader exactly as planned
+# the soft-object scenes below were chosen when the tips lifted straight out of the foam after a pull; the
+# release changes where a soft object lies for every later step, so they keep that release
+LIFT_STRAIGHT_OUT = {"release_back_m": 0.0}
 
 
 @contextmanager
@@ -200,7 +203,8 @@ def test_soft_bag_at_135_is_turned_by_a_thumb_finger_couple():
     # the far end in; a still thumb (align.couple_push_m = 0) lets the pulls turn the bag about its near end, slower
     err = {}
     for push in (0.015, 0.0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, align={"couple_push_m": push, "fence_pulls": 0}) as (b, _, _):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 380, align={"couple_push_m": push, "fence_pulls": 0},
+                           soft=LIFT_STRAIGHT_OUT) as (b, _, _):
             err[push] = abs(object_yaw_deg(b.observe().privileged.object_pose[3:]) - 90.0)
     assert err[0.015] <= 8.0 < 10.0 <= err[0.0], err
 
@@ -211,7 +215,7 @@ def test_soft_bag_at_135_is_turned_about_a_finger_fence():
     # near end out, so the bag turns about the fence point; the couple pull (fence off) turns it far less
     turn = {}
     for fence in (1, 0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, align={"fence_pulls": fence}) as (_, ctrl, ep):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, align={"fence_pulls": fence}, soft=LIFT_STRAIGHT_OUT) as (_, ctrl, ep):
             yaw = [object_yaw_deg(p[3:]) for p in ep.trial.sim.object_pose]
         t0 = ctrl.phase_ticks[Phase.ALIGN]  # the thumb waits behind the near end from the start: the first pull
         turn[fence] = yaw[t0] - yaw[-1]
@@ -223,11 +227,11 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
     # seed 3: the first drag pull lifts the sponge on the tips; released, it springs back out. Planned at once,
     # the final pull lowers onto it and pushes it further out, and the pinch starts with the near face far from
     # the thumb; after the wait the pull brings the near face onto the thumb. (The backstop of the scene as
-    # recorded: thumb.backstop_max_x_m 0.015 m.)
+    # recorded: thumb.backstop_max_x_m 0.015 m, and the tips lifted straight out of the foam.)
     gap, final_pull = {}, {}
     for wait in (20, 0):
         with _demo_episode("sponge", None, 3, 240, drag={"settle_max_ticks": wait},
-                           thumb={"backstop_max_x_m": 0.015}) as (_, ctrl, ep):
+                           thumb={"backstop_max_x_m": 0.015}, soft=LIFT_STRAIGHT_OUT) as (_, ctrl, ep):
             t = ctrl.phase_ticks[Phase.HOLD]  # the pinch
             near = float(ep.trial.sim.object_nodes_m[t][:, 0].min())
             gap[wait] = near - float(ctrl.tip_world(ep.trial.joint_pos_rad[t].astype(np.float64), "thumb")[0])
@@ -238,6 +242,19 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
 
 
 @pytest.mark.slow
+def test_the_tips_back_off_a_soft_face_before_they_lift():
+    # sponge seed 102: the first drag pull ends at tick ~133. Lifted straight from the foam, the tips carry the
+    # sponge up with them (its top from 4.3 cm above the table to 8 cm); backed off the far face first, they leave it on the lawn
+    top_m = {}
+    for back in (0.0, 0.025):
+        with _demo_episode("sponge", None, 102, 170, soft={"release_back_m": back}) as (_, ctrl, ep):
+            tags = [seg.tag for seg in ctrl.segments]
+            top_m[back] = float(ep.trial.sim.object_nodes_m[120:, :, 2].max()) - ctrl.table_z
+        assert ("back off" in tags) == (back > 0), tags
+    assert top_m[0.025] < 0.06 < 0.07 < top_m[0.0], top_m  # measured 0.049 against 0.080
+
+
+@pytest.mark.slow
 def test_a_short_object_is_squeezed_level():
     # sponge seed 4 (4 cm tall): with the long objects' finger lift in the squeeze the tips ride up its far face
     # over the top (~5 cm up) and press on its top edge, tilting it up over the thumb (on some builds of the
@@ -245,7 +262,7 @@ def test_a_short_object_is_squeezed_level():
     # and it is held
     tip_z, ok = {}, {}
     for lift in (0.0, 0.01):
-        with _demo_episode("sponge", None, 4, 630, grasp={"short_finger_lift_m": lift}) as (b, ctrl, ep):
+        with _demo_episode("sponge", None, 4, 630, grasp={"short_finger_lift_m": lift}, soft=LIFT_STRAIGHT_OUT) as (b, ctrl, ep):
             q = np.asarray(b.observe().joint_pos_rad)
             tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in HOOK_FINGERS) - ctrl.table_z
             ok[lift] = evaluate_sim_trial(b, ep.trial, "sponge")["success"]
@@ -279,7 +296,7 @@ def test_a_rigid_long_object_is_pinched_near_the_palm_and_lifted_into_the_finger
 def test_past_the_grasp_deadline_the_thumb_stays_and_the_pinch_starts_in_time():
     # bag at 45°, seed 3: aligned only at the deadline, with the thumb 3+ cm off the bag's centre line. Moving it
     # to the centre line then put the pinch off to tick 605, its squeeze still ramping in when the trial ended
-    with _demo_episode("pet_bottle_bag", 45.0, 3, 630) as (_, ctrl, ep):
+    with _demo_episode("pet_bottle_bag", 45.0, 3, 630, soft=LIFT_STRAIGHT_OUT) as (_, ctrl, ep):
         c = ctrl.config
     deadline, pinch = c.grasp.deadline_tick, ctrl.phase_ticks[Phase.HOLD]
     # aligned only at the deadline: the next pull is the final one (drag and its final pull begin together)
@@ -300,7 +317,7 @@ def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
     # (x 0.042 against 0.037 m for the bag, 0.038 against 0.020 m for the box) and held
     ok, x_pinch = {}, {}
     for x_min in (0.05, None):
-        with _demo_episode(obj, 45.0, seed, 630, drag={"push_out_min_x_m": x_min}) as (b, ctrl, ep):
+        with _demo_episode(obj, 45.0, seed, 630, drag={"push_out_min_x_m": x_min}, soft=LIFT_STRAIGHT_OUT) as (b, ctrl, ep):
             ok[x_min] = evaluate_sim_trial(b, ep.trial, obj)["success"]
             x_pinch[x_min] = float(ep.trial.sim.object_pose[ctrl.phase_ticks[Phase.HOLD]][0])
     assert ok[0.05], ok

@@ -48,7 +48,9 @@ Soft objects use a smaller leader lead while pulling (weaker force: ``soft.lead_
 motions (``soft.time_scale``), as in the paper ("the dataset for the petbottle bag was collected with
 weak force"), but the full grasp squeeze (``soft.grasp_scale``, and a deeper finger overshoot,
 ``grasp.off_centre_squeeze_m`` for a long one pinched off its centre): "in all cases, the object is firmly
-grasped by all fingers".
+grasped by all fingers". After a pull on a soft object the tips first back off the face they pressed
+(``soft.release_back_m``), then lift: lifted straight out of the foam, they carried the sponge up with
+them and the straightening fingers threw it back out.
 
 The leader moves as a person's hand in a data glove does (the paper's leader): whatever the plan asks,
 each joint of the command moves at most ``leader.max_vel_rad_s`` (4 rad/s) and changes speed by at
@@ -294,8 +296,12 @@ class SoftConfig:
     lead_scale: float = 0.45             # every leader lead scaled by this (a fence pull's excepted)
     time_scale: float = 1.4              # pull, thumb and squeeze durations scaled by this
     grasp_scale: float = 1.6             # the grasp squeeze scaled by this
+    release_back_m: float = 0.025        # after a pull each tip first backs off this far along the pull's reverse
+                                         # (out of the face it pressed), then lifts: foam clings to a lifted tip
 
     def validate(self) -> None:
+        if self.release_back_m < 0:
+            raise ValueError("release_back_m must be >= 0")
         if not 0 < self.lead_scale <= 1:
             raise ValueError("lead_scale must be in (0, 1]")
         if self.time_scale < 1:
@@ -366,6 +372,7 @@ FLAT_KEYS: dict[str, str] = {
     "off_centre_m": "grasp.off_centre_m", "squeeze_balance": "grasp.balance", "squeeze_boost_max": "grasp.boost_max",
     "thumb_squeeze_m": "grasp.thumb_squeeze_m",
     "soft_lead_scale": "soft.lead_scale", "soft_time_scale": "soft.time_scale", "soft_grasp_scale": "soft.grasp_scale",
+    "soft_release_back_m": "soft.release_back_m",
     "leader_max_vel_rad_s": "leader.max_vel_rad_s", "leader_max_acc_rad_s2": "leader.max_acc_rad_s2",
 }
 # Flat keys of options since removed, with the only value they ever had (a file may carry it; any other
@@ -1069,14 +1076,24 @@ class ScriptedDemonstrator:
                 idx = list(FINGER_JOINTS[f])
                 qw[idx] = qf[idx]
             ways.append(qw.copy())
-        q_up = qw.copy()
+        q_back = qw.copy()  # soft: the tips back off the pressed face before they lift
+        back_m = c.soft.release_back_m if self.soft else 0.0
+        if back_m > 0:
+            for f, (_, _, hook, end) in hooks.items():
+                if f == "thumb" and thumb_stays:
+                    continue
+                d = hook - end
+                qf, _ = self.ik(f, self.tip_world(qw, f) + d / max(float(np.linalg.norm(d)), 1e-9) * back_m, q_back)
+                idx = list(FINGER_JOINTS[f])
+                q_back[idx] = qf[idx]
+        q_up = q_back.copy()
         if thumb_stays:  # the waiting thumb pushed along: it stays where it ended (the caller moves the backstop)
             q_rest = q_rest.copy()
             q_rest[12:16] = qw[12:16]
         for f in hooks:
             if f == "thumb" and thumb_stays:
                 continue
-            qf, _ = self.ik(f, self.tip_world(qw, f) + np.array([0.0, 0.0, 0.03]), qw)
+            qf, _ = self.ik(f, self.tip_world(q_back, f) + np.array([0.0, 0.0, 0.03]), q_back)
             idx = list(FINGER_JOINTS[f])
             q_up[idx] = qf[idx]
         # reach along straight tip lines (IK waypoints): a joint-space sweep from the straight finger
@@ -1106,6 +1123,9 @@ class ScriptedDemonstrator:
             prev = w
         if final:
             return
+        if back_m > 0:
+            t = self._add(t, self._ticks(c.pull.release_ticks // 2), prev, q_back, "back off", lead=1.0)
+            prev = q_back
         t = self._add(t, self._ticks(c.pull.release_ticks // 2), prev, q_up, "release", lead=1.0)
         self._add(t, self._ticks(c.pull.release_ticks - c.pull.release_ticks // 2), q_up, q_rest, "straighten", lead=1.0)
 
