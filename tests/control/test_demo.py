@@ -160,7 +160,7 @@ def test_early_table_retract_fails():
 UNBOUNDED = {"leader": {"max_vel_rad_s": 0.0, "max_acc_rad_s2": 0.0}}  # the leader exactly as planned
 # the soft-object scenes below were chosen when the tips lifted straight out of the foam after a pull; the
 # release changes where a soft object lies for every later step, so they keep that release
-LIFT_STRAIGHT_OUT = {"release_back_m": 0.0}
+LIFT_STRAIGHT_OUT = {"release_back_m": 0.0, "short_release_clear_m": 0.0}
 
 
 @contextmanager
@@ -247,11 +247,25 @@ def test_the_tips_back_off_a_soft_face_before_they_lift():
     # sponge up with them (its top from 4.3 cm above the table to 8 cm); backed off the far face first, they leave it on the lawn
     top_m = {}
     for back in (0.0, 0.025):
-        with _demo_episode("sponge", None, 102, 170, soft={"release_back_m": back}) as (_, ctrl, ep):
+        with _demo_episode("sponge", None, 102, 170, soft={"release_back_m": back, "short_release_clear_m": 0.0}) as (_, ctrl, ep):
             tags = [seg.tag for seg in ctrl.segments]
             top_m[back] = float(ep.trial.sim.object_nodes_m[120:, :, 2].max()) - ctrl.table_z
         assert ("back off" in tags) == (back > 0), tags
     assert top_m[0.025] < 0.06 < 0.07 < top_m[0.0], top_m  # measured 0.049 against 0.080
+
+
+@pytest.mark.slow
+def test_released_tips_lift_clear_of_a_soft_top():
+    # sponge seed 102 (4.3 cm tall, pulled at 2.4 cm): the 3 cm lift leaves the tip centres ~1 cm above its top,
+    # where the foam still drags on them; with soft.short_release_clear_m they rise that far above it
+    lifted_m = {}
+    for clear in (0.0, 0.03):
+        with _demo_episode("sponge", None, 102, 150, soft={"short_release_clear_m": clear}) as (_, ctrl, ep):
+            reach = next(sg for sg in ctrl.segments if sg.tag == "reach")  # the first pull, planned at its t0
+            seg = next(sg for sg in ctrl.segments if sg.tag == "release")
+            top = float(ep.trial.sim.object_nodes_m[reach.t0][:, 2].max())
+            lifted_m[clear] = min(float(ctrl.tip_world(seg.q1, f)[2]) for f in HOOK_FINGERS) - top
+    assert lifted_m[0.0] < 0.02 < 0.025 < lifted_m[0.03], lifted_m  # measured 0.013 against 0.029
 
 
 @pytest.mark.slow

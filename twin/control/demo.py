@@ -49,8 +49,9 @@ motions (``soft.time_scale``), as in the paper ("the dataset for the petbottle b
 weak force"), but the full grasp squeeze (``soft.grasp_scale``, and a deeper finger overshoot,
 ``grasp.off_centre_squeeze_m`` for a long one pinched off its centre): "in all cases, the object is firmly
 grasped by all fingers". After a pull on a soft object the tips first back off the face they pressed
-(``soft.release_back_m``), then lift: lifted straight out of the foam, they carried the sponge up with
-them and the straightening fingers threw it back out.
+(``soft.release_back_m``), then lift, clear of a short object's top (``soft.short_release_clear_m``):
+lifted straight out of the foam, they carried the sponge up with them and the straightening fingers
+threw it back out.
 
 The leader moves as a person's hand in a data glove does (the paper's leader): whatever the plan asks,
 each joint of the command moves at most ``leader.max_vel_rad_s`` (4 rad/s) and changes speed by at
@@ -298,10 +299,13 @@ class SoftConfig:
     grasp_scale: float = 1.6             # the grasp squeeze scaled by this
     release_back_m: float = 0.025        # after a pull each tip first backs off this far along the pull's reverse
                                          # (out of the face it pressed), then lifts: foam clings to a lifted tip
+    short_release_clear_m: float = 0.03  # ... and lifts 3 cm or, on a short object, until the tip centre is this
+                                         # far above its top, whichever is higher (0 = 3 cm; the bag, long, is
+                                         # dropped more often when its tips rise that far)
 
     def validate(self) -> None:
-        if self.release_back_m < 0:
-            raise ValueError("release_back_m must be >= 0")
+        if self.release_back_m < 0 or self.short_release_clear_m < 0:
+            raise ValueError("release_back_m and short_release_clear_m must be >= 0")
         if not 0 < self.lead_scale <= 1:
             raise ValueError("lead_scale must be in (0, 1]")
         if self.time_scale < 1:
@@ -372,7 +376,7 @@ FLAT_KEYS: dict[str, str] = {
     "off_centre_m": "grasp.off_centre_m", "squeeze_balance": "grasp.balance", "squeeze_boost_max": "grasp.boost_max",
     "thumb_squeeze_m": "grasp.thumb_squeeze_m",
     "soft_lead_scale": "soft.lead_scale", "soft_time_scale": "soft.time_scale", "soft_grasp_scale": "soft.grasp_scale",
-    "soft_release_back_m": "soft.release_back_m",
+    "soft_release_back_m": "soft.release_back_m", "soft_short_release_clear_m": "soft.short_release_clear_m",
     "leader_max_vel_rad_s": "leader.max_vel_rad_s", "leader_max_acc_rad_s2": "leader.max_acc_rad_s2",
 }
 # Flat keys of options since removed, with the only value they ever had (a file may carry it; any other
@@ -1093,7 +1097,11 @@ class ScriptedDemonstrator:
         for f in hooks:
             if f == "thumb" and thumb_stays:
                 continue
-            qf, _ = self.ik(f, self.tip_world(q_back, f) + np.array([0.0, 0.0, 0.03]), q_back)
+            p_tip = self.tip_world(q_back, f)
+            lift = 0.03
+            if self.soft and not self.long and c.soft.short_release_clear_m > 0:
+                lift = max(lift, self._top_z() + c.soft.short_release_clear_m - float(p_tip[2]))
+            qf, _ = self.ik(f, p_tip + np.array([0.0, 0.0, lift]), q_back)
             idx = list(FINGER_JOINTS[f])
             q_up[idx] = qf[idx]
         # reach along straight tip lines (IK waypoints): a joint-space sweep from the straight finger
