@@ -215,7 +215,8 @@ def test_soft_bag_at_135_is_turned_about_a_finger_fence():
     # near end out, so the bag turns about the fence point; the couple pull (fence off) turns it far less
     turn = {}
     for fence in (1, 0):
-        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, align={"fence_pulls": fence}, soft=LIFT_STRAIGHT_OUT) as (_, ctrl, ep):
+        with _demo_episode("pet_bottle_bag", 135.0, 0, 150, align={"fence_pulls": fence},
+                           soft=LIFT_STRAIGHT_OUT) as (_, ctrl, ep):
             yaw = [object_yaw_deg(p[3:]) for p in ep.trial.sim.object_pose]
         t0 = ctrl.phase_ticks[Phase.ALIGN]  # the thumb waits behind the near end from the start: the first pull
         turn[fence] = yaw[t0] - yaw[-1]
@@ -244,10 +245,12 @@ def test_a_released_sponge_is_left_to_settle_before_the_next_drag_pull():
 @pytest.mark.slow
 def test_the_tips_back_off_a_soft_face_before_they_lift():
     # sponge seed 102: the first drag pull ends at tick ~133. Lifted straight from the foam, the tips carry the
-    # sponge up with them (its top from 4.3 cm above the table to 8 cm); backed off the far face first, they leave it on the lawn
+    # sponge up with them (its top from 4.3 cm above the table to 8 cm); backed off the far face first, they
+    # leave it on the lawn
     top_m = {}
     for back in (0.0, 0.025):
-        with _demo_episode("sponge", None, 102, 170, soft={"release_back_m": back, "short_release_clear_m": 0.0}) as (_, ctrl, ep):
+        with _demo_episode("sponge", None, 102, 170,
+                           soft={"release_back_m": back, "short_release_clear_m": 0.0}) as (_, ctrl, ep):
             tags = [seg.tag for seg in ctrl.segments]
             top_m[back] = float(ep.trial.sim.object_nodes_m[120:, :, 2].max()) - ctrl.table_z
         assert ("back off" in tags) == (back > 0), tags
@@ -276,7 +279,8 @@ def test_a_short_object_is_squeezed_level():
     # and it is held
     tip_z, ok = {}, {}
     for lift in (0.0, 0.01):
-        with _demo_episode("sponge", None, 4, 630, grasp={"short_finger_lift_m": lift}, soft=LIFT_STRAIGHT_OUT) as (b, ctrl, ep):
+        with _demo_episode("sponge", None, 4, 630, grasp={"short_finger_lift_m": lift},
+                           soft=LIFT_STRAIGHT_OUT) as (b, ctrl, ep):
             q = np.asarray(b.observe().joint_pos_rad)
             tip_z[lift] = max(float(ctrl.tip_world(q, f)[2]) for f in HOOK_FINGERS) - ctrl.table_z
             ok[lift] = evaluate_sim_trial(b, ep.trial, "sponge")["success"]
@@ -331,7 +335,8 @@ def test_an_object_near_the_wrist_is_pushed_out_before_the_pinch(obj, seed):
     # (x 0.042 against 0.037 m for the bag, 0.038 against 0.020 m for the box) and held
     ok, x_pinch = {}, {}
     for x_min in (0.05, None):
-        with _demo_episode(obj, 45.0, seed, 630, drag={"push_out_min_x_m": x_min}, soft=LIFT_STRAIGHT_OUT) as (b, ctrl, ep):
+        with _demo_episode(obj, 45.0, seed, 630, drag={"push_out_min_x_m": x_min},
+                           soft=LIFT_STRAIGHT_OUT) as (b, ctrl, ep):
             ok[x_min] = evaluate_sim_trial(b, ep.trial, obj)["success"]
             x_pinch[x_min] = float(ep.trial.sim.object_pose[ctrl.phase_ticks[Phase.HOLD]][0])
     assert ok[0.05], ok

@@ -300,8 +300,8 @@ class SoftConfig:
     release_back_m: float = 0.025        # after a pull each tip first backs off this far along the pull's reverse
                                          # (out of the face it pressed), then lifts: foam clings to a lifted tip
     short_release_clear_m: float = 0.03  # ... and lifts 3 cm or, on a short object, until the tip centre is this
-                                         # far above its top, whichever is higher (0 = 3 cm; the bag, long, is
-                                         # dropped more often when its tips rise that far)
+                                         # far above its top, whichever is higher (0 = 3 cm; a long one keeps
+                                         # 3 cm: the bag failed more often lifted that far)
 
     def validate(self) -> None:
         if self.release_back_m < 0 or self.short_release_clear_m < 0:
