@@ -158,3 +158,22 @@ def test_ray_local(tmp_path: Path):
     assert rep.ok and rep.backend == "ray" and len(rep.done) == 4, rep.format()
     for t in tasks:
         assert read_trial(tmp_path / t.filename()).meta.seed == t.seed
+
+
+def test_a_resumed_collect_never_mixes_demonstrator_settings(tmp_path: Path):
+    # a demonstrator trial made by a version with other defaults (here: one without soft.release_back_m) is left
+    # alone and reported, not skipped as done; one made with the same settings is skipped
+    tasks = [TrialTask("sponge", 90.0, 0, options={"ticks": 20, "evaluate": False})]
+    assert collect(tasks, tmp_path, workers=0, progress=False).done == [tasks[0].filename()]
+    again = collect(tasks, tmp_path, workers=0, progress=False)
+    assert again.ok and again.skipped == [tasks[0].filename()]
+    path = tmp_path / tasks[0].filename()
+    old = read_trial(path)
+    del old.meta.extra["controller_config"]["soft"]["release_back_m"]
+    write_trial(old, path)
+    before = path.read_bytes()
+    rep = collect(tasks, tmp_path, workers=0, progress=False)
+    assert not rep.ok and not rep.done and not rep.skipped
+    why = rep.failed[tasks[0].filename()]
+    assert "demonstrator settings soft.release_back_m 'not recorded' != 0.025" in why and str(path) in why
+    assert path.read_bytes() == before

@@ -15,7 +15,9 @@ Guarantees
   renames it into place. Killing a run (even SIGKILL) loses at most the trials in flight.
 - Resumable: a task whose final file exists and verifies is skipped. A final file that fails to
   verify is moved to ``out_dir/.corrupt/`` (kept, never deleted) and redone. A final file that
-  verifies but belongs to a different task (other controller) is left alone and reported as failed.
+  verifies but belongs to a different task (other controller, or a demonstrator trial recorded with
+  other settings, such as an earlier version's defaults) is left alone and reported as failed, so one
+  directory never mixes demonstrator settings.
 - One failing trial never stops the run: errors (with the runner's traceback) go into the report.
   A worker process that dies (segfault) is replaced; its trials are retried once.
 - One ``collect`` at a time per ``out_dir`` (an advisory lock file, released by the OS on kill).
@@ -54,7 +56,7 @@ from twin import __version__
 from twin.config import atomic_write_text, dumps_toml
 from twin.core.trial import TrialError, TrialInfo, is_temporary, read_info
 from twin.orchestrate.plan import TrialTask, check_plan
-from twin.orchestrate.tasks import run_trial_task
+from twin.orchestrate.tasks import demo_settings_differ, run_trial_task
 
 DEFAULT_RUNNER = f"{run_trial_task.__module__}:{run_trial_task.__name__}"  # named: workers import it
 
@@ -141,6 +143,8 @@ def _meta_matches(info: TrialInfo, task: TrialTask) -> str | None:
         bad.append(f"seed {m.seed} != {task.seed}")
     if m.controller and m.controller != task.controller:
         bad.append(f"controller {m.controller!r} != {task.controller!r}")
+    elif (settings := demo_settings_differ(task, m.extra)) is not None:
+        bad.append(settings)
     return "; ".join(bad) if bad else None
 
 

@@ -172,6 +172,33 @@ def evaluate_sim_trial(backend: Any, trial: Any, object_name: str) -> dict[str, 
     return evaluate_sim_grasp(backend, SuccessCriteria(), long_object=load_object_spec(object_name).long)
 
 
+def demo_settings_differ(task: TrialTask, extra: dict[str, Any]) -> str | None:
+    """A demonstrator trial file found where ``task`` writes (a resumed ``twin collect``): the settings it
+    records (``extra["controller_config"]``) against those ``task`` runs with now, as
+    ``"demonstrator settings TABLE.FIELD RECORDED != NOW, ..."``; None where they agree, the file records
+    none, or ``task`` searches (``attempts`` > 1: each kept run records its own variant). A field the file
+    does not record differs: it was made by a version without it."""
+    if task.controller != "demo" or int(task.options.get("attempts", 1)) > 1:
+        return None
+    got = extra.get("controller_config")
+    if not isinstance(got, dict):
+        return None
+    try:
+        got = DemoConfig.migrate(got)
+    except ValueError as exc:
+        return f"demonstrator settings unreadable ({exc})"
+    want = config_to_dict(config_from_dict(DemoConfig, dict(task.options.get("demo") or {}), "demo options"))
+    diffs = []
+    for table, values in want.items():
+        rec = got.get(table)
+        rec = rec if isinstance(rec, dict) else {}
+        diffs += [f"{table}.{name} {rec.get(name, 'not recorded')!r} != {value!r}"
+                  for name, value in values.items() if rec.get(name, "not recorded") != value]
+    if not diffs:
+        return None
+    return "demonstrator settings " + ", ".join(diffs[:3]) + (f" and {len(diffs) - 3} more" if len(diffs) > 3 else "")
+
+
 def run_trial_task(task: TrialTask, out_path: str | os.PathLike) -> dict[str, Any]:
     """The `twin collect` runner: writes the trial of ``task`` atomically to ``out_path`` and returns a summary."""
     opts = dict(task.options)
