@@ -1080,30 +1080,26 @@ class ScriptedDemonstrator:
                 idx = list(FINGER_JOINTS[f])
                 qw[idx] = qf[idx]
             ways.append(qw.copy())
-        q_back = qw.copy()  # soft: the tips back off the pressed face before they lift
+        # the release: on a soft object each tip first backs off the face it pressed (q_back), then it lifts
+        # 3 cm, or on a short soft object until it is soft.short_release_clear_m above the top (q_up)
         back_m = c.soft.release_back_m if self.soft else 0.0
-        if back_m > 0:
-            for f, (_, _, hook, end) in hooks.items():
-                if f == "thumb" and thumb_stays:
-                    continue
+        clear_z = self._top_z() + c.soft.short_release_clear_m \
+            if self.soft and not self.long and c.soft.short_release_clear_m > 0 else None
+        q_back, q_up = qw.copy(), qw.copy()
+        for f, (_, _, hook, end) in hooks.items():
+            if f == "thumb" and thumb_stays:
+                continue
+            idx = list(FINGER_JOINTS[f])
+            p_tip = self.tip_world(qw, f)
+            if back_m > 0:
                 d = hook - end
-                qf, _ = self.ik(f, self.tip_world(qw, f) + d / max(float(np.linalg.norm(d)), 1e-9) * back_m, q_back)
-                idx = list(FINGER_JOINTS[f])
-                q_back[idx] = qf[idx]
-        q_up = q_back.copy()
+                q_back[idx] = self.ik(f, p_tip + d / max(float(np.linalg.norm(d)), 1e-9) * back_m, q_back)[0][idx]
+                p_tip = self.tip_world(q_back, f)
+            lift = 0.03 if clear_z is None else max(0.03, clear_z - float(p_tip[2]))
+            q_up[idx] = self.ik(f, p_tip + np.array([0.0, 0.0, lift]), q_back)[0][idx]
         if thumb_stays:  # the waiting thumb pushed along: it stays where it ended (the caller moves the backstop)
             q_rest = q_rest.copy()
             q_rest[12:16] = qw[12:16]
-        for f in hooks:
-            if f == "thumb" and thumb_stays:
-                continue
-            p_tip = self.tip_world(q_back, f)
-            lift = 0.03
-            if self.soft and not self.long and c.soft.short_release_clear_m > 0:
-                lift = max(lift, self._top_z() + c.soft.short_release_clear_m - float(p_tip[2]))
-            qf, _ = self.ik(f, p_tip + np.array([0.0, 0.0, lift]), q_back)
-            idx = list(FINGER_JOINTS[f])
-            q_up[idx] = qf[idx]
         # reach along straight tip lines (IK waypoints): a joint-space sweep from the straight finger
         # arcs down through the object's far side and knocks it
         n_reach = 4
